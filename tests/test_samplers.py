@@ -1,0 +1,167 @@
+import math
+
+import pytest
+import torch
+
+from torchrl_cplan import consistency_sampler, consistency_times, heun_sampler, karras_sigmas
+from torchrl_cplan.modules import guided_denoise, inpaint_history
+
+SD = 0.5
+
+
+def gaussian_denoiser(x, sigma, return_to_go=None, drop_mask=None):
+    """The exact denoiser E[x0 | x] for data N(0, SD^2 I)."""
+    sigma = torch.as_tensor(sigma, dtype=x.dtype)
+    sigma = sigma.reshape(*sigma.shape, *(1,) * (x.ndim - sigma.ndim))
+    return x * SD**2 / (sigma**2 + SD**2)
+
+
+class CountingDenoiser:
+    """Conditional output c * x, unconditional output u * x; counts calls and records batch sizes."""
+
+    def __init__(self, cond=2.0, uncond=0.5):
+        self.cond, self.uncond, self.calls, self.inputs = cond, uncond, [], []
+
+    def __call__(self, x, sigma, return_to_go=None, drop_mask=None):
+        self.calls.append(x.shape[0])
+        self.inputs.append(x.clone())
+        if drop_mask is None:
+            drop_mask = torch.full(x.shape[:1], return_to_go is None)
+        scale = torch.where(drop_mask, torch.tensor(self.uncond), torch.tensor(self.cond))
+        return x * scale[:, None, None]
+
+
+class TestHeunSampler:
+    @pytest.mark.parametrize("num_steps,rtol", [(18, 0.06), (100, 2e-3), (400, 1e-4)])
+    def test_matches_probability_flow_solution(self, num_steps, rtol):
+        # dx/dsigma = x sigma / (sigma^2 + SD^2)  =>  x(0) = x(T) SD / sqrt(T^2 + SD^2).
+        T = 80.0
+        x_T = T * torch.randn(256, 8, 2, dtype=torch.float64)
+        out = heun_sampler(gaussian_denoiser, x_T, karras_sigmas(num_steps).flip(0))
+        exact = x_T * SD / math.sqrt(T**2 + SD**2)
+        torch.testing.assert_close(out, exact, rtol=rtol, atol=0)
+
+    def test_second_order_convergence(self):
+        x_T = torch.full((1, 1, 1), 80.0, dtype=torch.float64)
+        exact = 80.0 * SD / math.sqrt(80**2 + SD**2)
+        errors = {n: abs(heun_sampler(gaussian_denoiser, x_T, karras_sigmas(n).flip(0)).item() - exact) for n in (40, 100)}
+        order = math.log(errors[40] / errors[100]) / math.log(100 / 40)
+        assert 1.8 < order < 2.5
+
+    def test_number_of_evaluations(self):
+        D = CountingDenoiser(1.0, 1.0)
+        heun_sampler(D, torch.randn(3, 4, 2), karras_sigmas(5).flip(0))
+        assert len(D.calls) == 2 * 5 - 1
+
+    def test_cfg_one_batched_forward(self):
+        D = CountingDenoiser()
+        heun_sampler(D, torch.randn(3, 4, 2), [10.0, 1.0], return_to_go=torch.ones(3, 1), guidance_scale=1.5)
+        assert D.calls == [6, 6, 6]  # 3 evaluations, each one forward over [cond; uncond]
+
+    def test_cfg_formula(self):
+        D = CountingDenoiser(cond=2.0, uncond=0.5)
+        x = torch.randn(3, 4, 2)
+        w = torch.tensor([0.0, 1.0, 2.5])
+        out = guided_denoise(D, x, 1.0, torch.ones(3, 1), w)
+        torch.testing.assert_close(out, ((w + 1) * 2.0 - w * 0.5)[:, None, None] * x)
+        # w = 0 equals the conditional model; identical outputs equal either.
+        torch.testing.assert_close(guided_denoise(D, x, 1.0, torch.ones(3, 1), 0.0), 2.0 * x)
+        same = CountingDenoiser(cond=1.3, uncond=1.3)
+        torch.testing.assert_close(guided_denoise(same, x, 1.0, torch.ones(3, 1), 4.0), 1.3 * x)
+
+    def test_inpainting_before_every_call_and_at_the_end(self):
+        D = CountingDenoiser(0.9, 0.9)
+        history = torch.randn(3, 2, 2)
+        out = heun_sampler(D, 10 * torch.randn(3, 6, 2), [10.0, 3.0, 1.0], inpaint=lambda y: inpaint_history(y, history))
+        assert torch.equal(out[:, :2], history)
+        assert all(torch.equal(x[:, :2], history) for x in D.inputs)
+
+    def test_deterministic_and_churn_uses_generator(self):
+        x = 10 * torch.randn(2, 4, 2)
+        sig = karras_sigmas(6, sigma_max=10.0).flip(0)
+        assert torch.equal(heun_sampler(gaussian_denoiser, x, sig), heun_sampler(gaussian_denoiser, x, sig))
+        a = heun_sampler(gaussian_denoiser, x, sig, S_churn=5.0, generator=torch.Generator().manual_seed(1))
+        b = heun_sampler(gaussian_denoiser, x, sig, S_churn=5.0, generator=torch.Generator().manual_seed(1))
+        c = heun_sampler(gaussian_denoiser, x, sig, S_churn=5.0, generator=torch.Generator().manual_seed(2))
+        assert torch.equal(a, b) and not torch.equal(a, c)
+
+    @pytest.mark.parametrize("sigmas", [[1.0, 0.0], [1.0, -0.5], [1.0, 2.0], [], [float("nan")]])
+    def test_bad_sigmas(self, sigmas):
+        with pytest.raises(ValueError, match="sigmas"):
+            heun_sampler(gaussian_denoiser, torch.randn(2, 4, 2), sigmas)
+
+    def test_nan_input(self):
+        x = torch.randn(2, 4, 2)
+        x[0, 1, 1] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            heun_sampler(gaussian_denoiser, x, [1.0])
+
+
+def exact_consistency(x, t, return_to_go=None, guidance_scale=None, eps=0.002):
+    """The exact consistency function for data N(0, SD^2 I): x_t -> x_eps along the probability flow ODE."""
+    t = torch.as_tensor(t, dtype=x.dtype)
+    return x * torch.sqrt((eps**2 + SD**2) / (t**2 + SD**2))
+
+
+class TestConsistencySampler:
+    def test_one_step_is_exact_in_distribution(self):
+        x_T = 80 * torch.randn(20000, 1, 1, dtype=torch.float64)
+        out = consistency_sampler(exact_consistency, x_T, [80.0], sigma_min=0.002)
+        assert abs(out.std().item() - SD) < 0.01
+
+    def test_algorithm_2_by_hand(self):
+        eps, times = 0.002, [80.0, 2.0, 0.5]
+        calls = []
+
+        def f(x, t, return_to_go=None, guidance_scale=None):
+            calls.append((float(t), guidance_scale))
+            return 0.5 * x + t
+
+        x_T = 80 * torch.randn(2, 4, 3)
+        out = consistency_sampler(f, x_T, times, guidance_scale=0.7, generator=torch.Generator().manual_seed(3), sigma_min=eps)
+        gen = torch.Generator().manual_seed(3)
+        x = 0.5 * x_T + 80.0
+        for t in times[1:]:
+            x = 0.5 * (x + math.sqrt(t**2 - eps**2) * torch.randn(x.shape, generator=gen)) + t
+        torch.testing.assert_close(out, x)
+        assert calls == [(80.0, 0.7), (2.0, 0.7), (0.5, 0.7)]
+
+    def test_inpainting_and_reproducibility(self):
+        history = torch.randn(3, 2, 2)
+        seen = []
+
+        def f(x, t, return_to_go=None):
+            seen.append(x[:, :2].clone())
+            return x * 0.1
+
+        kw = dict(inpaint=lambda y: inpaint_history(y, history), sigma_min=0.002)
+        x_T = 80 * torch.randn(3, 6, 2)
+        a = consistency_sampler(f, x_T, [80.0, 1.0], generator=torch.Generator().manual_seed(0), **kw)
+        b = consistency_sampler(f, x_T, [80.0, 1.0], generator=torch.Generator().manual_seed(0), **kw)
+        assert torch.equal(a, b) and torch.equal(a[:, :2], history)
+        assert all(torch.equal(s, history) for s in seen)
+
+    def test_bad_times(self):
+        with pytest.raises(ValueError, match="times"):
+            consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [80.0, 0.001], sigma_min=0.002)
+        with pytest.raises(ValueError, match="times"):
+            consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [1.0, 80.0])
+
+
+class TestConsistencyTimes:
+    def test_default_times(self):
+        assert consistency_times(1) == [80.0]
+        times = consistency_times(2)
+        grid = karras_sigmas(40).flip(0).tolist()
+        assert times == [grid[0], grid[20]]
+        assert len(consistency_times(5)) == 5
+        with pytest.raises(ValueError):
+            consistency_times(0)
+
+
+def test_inpaint_history_shapes():
+    x, h = torch.randn(2, 5, 3), torch.randn(2, 2, 3)
+    out = inpaint_history(x, h)
+    assert torch.equal(out[:, :2], h) and torch.equal(out[:, 2:], x[:, 2:])
+    with pytest.raises(ValueError, match="history"):
+        inpaint_history(x, torch.randn(2, 2, 4))

@@ -1,0 +1,4 @@
+"""Offline data: Minari datasets in TorchRL replay buffers, trajectory windows, generation and scores."""
+from torchrl_cplan.data.normalizer import Normalizer
+from torchrl_cplan.data.dataset import OfflineDataset, load_dataset
+from torchrl_cplan.data.windows import make_transition_buffer, make_window_buffer, return_to_go

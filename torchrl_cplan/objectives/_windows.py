@@ -1,0 +1,47 @@
+"""Reading trajectory windows from a tensordict and the masked per-sample mean shared by the sequence losses."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_cplan._utils import check_finite, check_trailing_shape, get_entry
+
+
+def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
+    """Returns ``(x0 [*B, L, D], return_to_go [*B, 1], loss_mask [*B, L])`` with shapes and values checked.
+
+    ``loss_mask`` is the per-step ``mask`` (all True when absent) with the history rows ``0..C`` switched off.
+    """
+    keys = loss.tensor_keys
+    x0 = get_entry(tensordict, keys.observation)
+    return_to_go = get_entry(tensordict, keys.return_to_go)
+    check_trailing_shape(f"{keys.observation!r}", x0, (None, obs_dim))
+    if x0.ndim < 3:
+        raise ValueError(f"{keys.observation!r} must have shape [*B, L, obs_dim] with a batch, found {list(x0.shape)}.")
+    batch_shape, length = x0.shape[:-2], x0.shape[-2]
+    if return_to_go.shape != (*batch_shape, 1):
+        raise ValueError(
+            f"{keys.return_to_go!r} must have shape {[*batch_shape, 1]}, found {list(return_to_go.shape)}."
+        )
+    if length <= loss.history_length + 1:
+        raise ValueError(
+            f"{keys.observation!r} has {length} rows: it needs more than history_length + 1 = "
+            f"{loss.history_length + 1} (C history rows, the current state and at least one planned state)."
+        )
+    check_finite(f"{keys.observation!r}", x0)
+    check_finite(f"{keys.return_to_go!r}", return_to_go)
+    mask = tensordict.get(keys.mask, default=None)
+    if mask is None:
+        mask = torch.ones(x0.shape[:-1], dtype=torch.bool, device=x0.device)
+    elif mask.shape != x0.shape[:-1]:
+        raise ValueError(f"{keys.mask!r} must have shape {list(x0.shape[:-1])}, found {list(mask.shape)}.")
+    planned = torch.arange(length, device=x0.device) > loss.history_length
+    return x0, return_to_go.to(x0.dtype), mask.bool() & planned
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-sample mean of ``values: [*B, L, D]`` over the rows where ``mask: [*B, L]`` is True -> ``[*B]``."""
+    weights = mask.to(values.dtype).unsqueeze(-1)
+    total = (values * weights).sum(dim=(-2, -1))
+    count = weights.sum(dim=(-2, -1)) * values.shape[-1]
+    return total / count.clamp_min(1)

@@ -1,0 +1,160 @@
+"""GuidedConsistencyDistillationLoss: one-stage guided consistency distillation (the paper's Algorithm 1)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_cplan._utils import append_dims, check_finite
+from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
+from torchrl_cplan.modules.samplers import guided_denoise, inpaint_history
+from torchrl_cplan.objectives._windows import masked_mean, read_windows
+
+
+class GuidedConsistencyDistillationLoss(LossModule):
+    """Distils a guided EDM teacher into a consistency student that takes the guidance scale w as input.
+
+    Algorithm 1: ``n ~ U{1, ..., N-1}``, ``w ~ U[w_min, w_max]``, ``x_{t_{n+1}} = x0 + t_{n+1} z``; one teacher ODE
+    step from ``t_{n+1}`` to ``t_n`` with the guided derivative ``(x - D_w(x)) / t``,
+    ``D_w = (w + 1) D(x, c) - w D(x, null)`` (Heun by default, Euler as an option); the loss is
+    ``d(f_theta(x_{t_{n+1}}, w, c, t_{n+1}), f_theta-(x_hat_{t_n}, w, c, t_n))`` over the planned, valid rows,
+    with the history (rows ``0..C``) written into every network input. The target parameters ``theta-`` come
+    from ``convert_to_functional(..., create_target_params=True)``; update them with
+    ``torchrl.objectives.SoftUpdate(loss, eps=mu)``. The teacher's parameters are buffers: frozen, outside
+    every optimizer built from ``loss.parameters()``.
+
+    Args:
+        student: a :class:`ConsistencyPrecond` (e.g. ``ConsistencyPrecond.from_teacher(teacher)``).
+        teacher: the trained :class:`EDMPrecond`.
+        history_length: C.
+        num_scales: N, the size of the Karras grid of eq. 2.
+        guidance_scale_min, guidance_scale_max: w's range (paper: 0 and 1).
+        solver: ``"heun"`` or ``"euler"``, the teacher ODE step.
+        distance: ``"l2"`` (squared L2, the paper's) or ``"pseudo_huber"`` (Song & Dhariwal 2023).
+        huber_c: the pseudo-Huber constant, on the per-element RMS scale.
+        reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+
+    Input keys are those of :class:`~torchrl_cplan.objectives.EDMLoss`. Output: ``loss_consistency`` and the
+    metrics ``consistency_rmse`` and ``guidance_scale_mean``.
+    """
+
+    _loss_mask_key = None
+    student_network: ConsistencyPrecond
+    student_network_params: TensorDictParams
+    target_student_network_params: TensorDictParams
+    teacher_network: EDMPrecond
+    teacher_network_params: TensorDictParams
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of the input tensordict.
+
+        Attributes:
+            observation: normalised state windows ``[*B, C+H, obs_dim]``. Defaults to ``"observation"``.
+            return_to_go: normalised return condition ``[*B, 1]``. Defaults to ``"return_to_go"``.
+            mask: per-step validity ``[*B, C+H]``; optional. Defaults to ``"mask"``.
+        """
+
+        observation: NestedKey = "observation"
+        return_to_go: NestedKey = "return_to_go"
+        mask: NestedKey = "mask"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        student: ConsistencyPrecond,
+        teacher: EDMPrecond,
+        *,
+        history_length: int,
+        num_scales: int = 40,
+        guidance_scale_min: float = 0.0,
+        guidance_scale_max: float = 1.0,
+        solver: str = "heun",
+        distance: str = "l2",
+        huber_c: float = 0.00054,
+        reduction: str = "mean",
+    ):
+        super().__init__()
+        if solver not in ("heun", "euler"):
+            raise ValueError(f"solver must be 'heun' or 'euler', found {solver!r}.")
+        if distance not in ("l2", "pseudo_huber"):
+            raise ValueError(f"distance must be 'l2' or 'pseudo_huber', found {distance!r}.")
+        if not guidance_scale_min <= guidance_scale_max:
+            raise ValueError(f"Need guidance_scale_min <= guidance_scale_max, found {guidance_scale_min}, "
+                             f"{guidance_scale_max}.")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', found {reduction!r}.")
+        if student.obs_dim != teacher.obs_dim:
+            raise ValueError(f"student and teacher obs_dim differ: {student.obs_dim} vs {teacher.obs_dim}.")
+        self.history_length = int(history_length)
+        self.num_scales = int(num_scales)
+        self.guidance_scale_min, self.guidance_scale_max = float(guidance_scale_min), float(guidance_scale_max)
+        self.solver, self.distance, self.huber_c = solver, distance, float(huber_c)
+        self.reduction = reduction
+        self.register_buffer("sigmas", karras_sigmas(num_scales, teacher.sigma_min, teacher.sigma_max))
+
+        self.convert_to_functional(student, "student_network", create_target_params=True)
+        # The frozen teacher: parameters stored as buffers, so that no optimizer ever sees them.
+        teacher_params = TensorDict.from_module(teacher).detach().clone()
+        self.teacher_network_params = TensorDictParams(teacher_params, no_convert=True)
+        self.__dict__["teacher_network"] = teacher
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [keys.observation, keys.return_to_go, keys.mask]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return ["loss_consistency", "consistency_rmse", "guidance_scale_mean"]
+
+    def _teacher_step(self, x, t_cur, t_next, return_to_go, w, history):
+        """One guided ODE step of the teacher from ``t_cur`` to ``t_next`` (per-sample ``[*B]`` times)."""
+
+        def derivative(y, t):
+            y = inpaint_history(y, history)
+            return (y - guided_denoise(self.teacher_network, y, t, return_to_go, w)) / append_dims(t, y.ndim)
+
+        dt = append_dims(t_next - t_cur, x.ndim)
+        d = derivative(x, t_cur)
+        x_next = x + dt * d
+        if self.solver == "heun":
+            x_next = x + dt * (d + derivative(x_next, t_next)) / 2
+        return inpaint_history(x_next, history)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x0, return_to_go, loss_mask = read_windows(self, tensordict, self.teacher_network.obs_dim)
+        batch_shape, device, dtype = x0.shape[:-2], x0.device, x0.dtype
+        history = x0[..., : self.history_length + 1, :]
+        # Algorithm 1, line 4: n ~ U{1..N-1} (0-based here: t_n = sigmas[n], t_{n+1} = sigmas[n + 1]); w ~ U[w_min, w_max].
+        n = torch.randint(0, self.num_scales - 1, batch_shape, device=device)
+        t_n, t_next = self.sigmas[n].to(dtype), self.sigmas[n + 1].to(dtype)
+        w = torch.empty(batch_shape, device=device, dtype=dtype).uniform_(self.guidance_scale_min, self.guidance_scale_max)
+        # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
+        x_next = inpaint_history(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), history)
+        with torch.no_grad():
+            # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
+            with self.teacher_network_params.to_module(self.teacher_network):
+                x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, history)
+            with self.target_student_network_params.to_module(self.student_network):
+                target = self.student_network(x_hat, t_n, return_to_go=return_to_go, guidance_scale=w)
+        with self.student_network_params.to_module(self.student_network):
+            prediction = self.student_network(x_next, t_next, return_to_go=return_to_go, guidance_scale=w)
+        mse = masked_mean((prediction - target) ** 2, loss_mask)
+        if self.distance == "l2":
+            loss = mse
+        else:
+            loss = (mse + self.huber_c**2).sqrt() - self.huber_c
+        check_finite("loss_consistency", loss.detach())
+        return TensorDict(
+            {
+                "loss_consistency": self._reduce_loss(loss),
+                "consistency_rmse": mse.detach().mean().sqrt(),
+                "guidance_scale_mean": w.mean(),
+            },
+            batch_size=[],
+        )
