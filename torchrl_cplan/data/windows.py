@@ -101,11 +101,13 @@ class WindowSampler(StepSampler):
             raise ValueError(f"Need history_length >= 0 and horizon >= 1; found {history_length}, {horizon}.")
         self.offsets = torch.arange(-history_length, horizon)
 
-    def sample(self, storage, batch_size: int):
-        k = self._draw(batch_size)
+    def window_rows(self, k: torch.Tensor) -> torch.Tensor:
+        """Step rows ``[B, C + H]`` of the windows centred on the step rows ``k`` ``[B]``."""
         rows = k.unsqueeze(-1) + self.offsets
-        rows = torch.maximum(torch.minimum(rows, self.last[k].unsqueeze(-1)), self.first[k].unsqueeze(-1))
-        return rows, {}
+        return torch.maximum(torch.minimum(rows, self.last[k].unsqueeze(-1)), self.first[k].unsqueeze(-1))
+
+    def sample(self, storage, batch_size: int):
+        return self.window_rows(self._draw(batch_size)), {}
 
 
 class WindowTransform(Transform):
