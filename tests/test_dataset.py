@@ -9,7 +9,7 @@ import torch
 from tensordict import MemoryMappedTensor
 
 from torchrl_cplan.data import OfflineDataset, load_dataset
-from torchrl_cplan.data import _cache
+from torchrl_cplan.data import _cache, _minari_io
 from torchrl_cplan.data._synthetic import write_synthetic_minari
 
 LENGTHS = [1500, 4, 700, 1, 800]  # 3005 steps; a 1-step and a 4-step episode
@@ -98,6 +98,13 @@ class TestLoadDataset:
             load_dataset("mujoco/hopper/medium-v0")
         assert time.monotonic() - t0 < 1.0
         assert "minari download mujoco/hopper/medium-v0" in str(info.value)
+
+    def test_download_without_network_fails_fast(self, paths, monkeypatch):
+        monkeypatch.setattr(_minari_io, "_REMOTE_PROBE", ("127.0.0.1", 9))  # a closed port: refused at once
+        t0 = time.monotonic()
+        with pytest.raises(FileNotFoundError, match="Cannot reach.*cplan data make hopper-medium"):
+            load_dataset("mujoco/hopper/medium-v0", download=True)
+        assert time.monotonic() - t0 < 3.0
 
     def test_source_change_rebuilds_cache(self, paths):
         write_synthetic_minari("test/box-v0", [30, 20], obs_dim=2, seed=0)

@@ -120,7 +120,7 @@ class TestWindows:
         np.testing.assert_allclose(rtg[:, 0].numpy(), expected, atol=1e-6)
         assert stats["gamma"] == gamma and stats["truncation"] == truncation and stats["max"] > stats["min"]
         rb = make_window_buffer(data, history_length=C, horizon=H, gamma=gamma, truncation=truncation)
-        assert rb.return_stats == stats
+        assert rb.return_stats == stats == data.stats["return_to_go"]
         k = torch.tensor([0, 1499, 1500, 2500, 3004])
         torch.testing.assert_close(windows_at(rb, k)["return_to_go"], rtg[k])
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import socket
 import warnings
 from pathlib import Path
@@ -27,13 +28,20 @@ def minari_root() -> Path:
     return Path(root) if root is not None else Path.home() / ".minari" / "datasets"
 
 
+def _recipe_guess(dataset_id: str) -> str:
+    """``"mujoco/hopper/medium-v0"`` -> ``"hopper-medium"`` (the naming of ``cplan data make`` recipes)."""
+    parts = [p for p in dataset_id.split("/") if p]
+    kind = re.sub(r"-v\d+$", "", parts[-1]) if parts else "<name>"
+    return f"{parts[-2]}-{kind}" if len(parts) >= 2 else kind
+
+
 def _not_found_message(dataset_id: str, path: Path) -> str:
-    name = dataset_id.split("/")[-1]
     return (
         f"Minari dataset {dataset_id!r} is not present locally (looked for {path / _METADATA_FILE}; set "
-        f"MINARI_DATASETS_PATH to change the folder). Generate it here with `cplan data make <name> ...` "
-        f"(see `cplan data list`; e.g. `cplan data make {name} --policies DIR`), or, where the network allows, "
-        f"download it with `minari download {dataset_id}` or `load_dataset({dataset_id!r}, download=True)`."
+        f"MINARI_DATASETS_PATH to change the folder). Generate a D4RL-style dataset here with "
+        f"`cplan data make <name> [--policies DIR] [--steps N]` (names: `cplan data list`; e.g. "
+        f"`cplan data make {_recipe_guess(dataset_id)}`), or, where the network allows, download it with "
+        f"`minari download {dataset_id}` or `load_dataset({dataset_id!r}, download=True)`."
     )
 
 

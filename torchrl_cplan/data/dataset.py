@@ -51,6 +51,10 @@ class OfflineDataset:
         metadata (dict, optional): Minari's metadata (``ref_min_score``, ``env_spec``, ...).
         cache_path (Path, optional): the cache entry the tensors are memory-mapped from.
 
+    Attributes:
+        stats (dict): dataset statistics computed on demand, e.g. ``stats["return_to_go"]`` (the scale of the
+            normalised return-to-go, set by :func:`torchrl_cplan.data.windows.return_to_go`).
+
     Examples:
         >>> data = load_dataset("mujoco/hopper/medium-v0")  # doctest: +SKIP
         >>> data.steps["observation"].shape  # doctest: +SKIP
@@ -73,6 +77,7 @@ class OfflineDataset:
         self.dataset_id = dataset_id
         self.metadata = dict(metadata or {})
         self.cache_path = cache_path
+        self.stats: dict[str, Any] = {}
 
     def __len__(self) -> int:
         return self.steps.shape[0]

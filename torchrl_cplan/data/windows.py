@@ -189,7 +189,7 @@ def return_to_go(data: OfflineDataset, gamma: float = 0.99, truncation: str = "b
     Returns:
         ``(rtg, stats)``: ``rtg`` ``[N, 1]`` float32 in ``[0, 1]``; ``stats`` a dict with ``gamma``,
         ``truncation``, ``min`` and ``max`` (the raw returns-to-go that map to 0 and 1). The stats are also stored
-        in ``data.metadata["return_to_go"]``.
+        in ``data.stats["return_to_go"]``.
 
     Examples:
         >>> rtg, stats = return_to_go(data, gamma=0.99)  # doctest: +SKIP
@@ -203,7 +203,7 @@ def return_to_go(data: OfflineDataset, gamma: float = 0.99, truncation: str = "b
     lo, hi = float(g.min()), float(g.max())
     rtg = ((g - lo) / max(hi - lo, 1e-12)).to(torch.float32).unsqueeze(-1)
     stats = {"gamma": gamma, "truncation": truncation, "min": lo, "max": hi}
-    data.metadata["return_to_go"] = stats
+    data.stats["return_to_go"] = stats
     return rtg, stats
 
 
