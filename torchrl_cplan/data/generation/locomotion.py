@@ -37,7 +37,7 @@ __all__ = [
 
 GENERATOR_VERSION = "torchrl_cplan-generation-0.1"
 DISCLAIMER = (
-    "D4RL-style dataset generated locally on Gymnasium v5 / PointMaze by torchrl_cplan; NOT the D4RL files, "
+    "D4RL-style dataset generated locally on Gymnasium v5 / PointMaze by torchrl_cplan, not the D4RL files, "
     "scores on it are not comparable with published D4RL numbers."
 )
 LOCOMOTION_ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}

@@ -157,6 +157,7 @@ class BehaviorPolicy:
         """
         p = self.params
         obs = np.asarray(obs, dtype=np.float64)
+        noise = None if noise is None else np.asarray(noise, dtype=np.float32)
         if self.time_feature:
             t = np.zeros(obs.shape[0]) if t is None else np.asarray(t, dtype=np.float64)
             obs = np.concatenate([obs, (1.0 - t / _TIME_FEATURE_HORIZON)[:, None]], axis=-1)
