@@ -82,7 +82,7 @@ class WaypointController:
     def _cell(self, xy: np.ndarray) -> tuple[int, int]:
         i, j = self.maze.cell_xy_to_rowcol(xy)
         rows, cols = self.free.shape
-        return int(np.clip(i, 0, rows - 1)), int(np.clip(j, 0, cols - 1))
+        return min(max(int(i), 0), rows - 1), min(max(int(j), 0), cols - 1)
 
     def next_cells(self, goal_cell: tuple[int, int]) -> dict[tuple[int, int], tuple[int, int]]:
         """For every free cell, the neighbour one step closer to ``goal_cell`` (BFS from the goal, cached)."""
