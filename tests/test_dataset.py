@@ -106,6 +106,16 @@ class TestLoadDataset:
             load_dataset("mujoco/hopper/medium-v0", download=True)
         assert time.monotonic() - t0 < 3.0
 
+    def test_cache_without_source(self, paths):
+        write_synthetic_minari("test/box-v0", [30, 20], obs_dim=2)
+        obs = load_dataset("test/box-v0").steps["observation"].clone()
+        minari.delete_dataset("test/box-v0")
+        with pytest.warns(UserWarning, match="unverified"):
+            data = load_dataset("test/box-v0")
+        assert torch.equal(data.steps["observation"], obs)
+        with pytest.raises(FileNotFoundError, match="cplan data make"):
+            load_dataset("test/box-v0", cache=False)
+
     def test_source_change_rebuilds_cache(self, paths):
         write_synthetic_minari("test/box-v0", [30, 20], obs_dim=2, seed=0)
         first = load_dataset("test/box-v0").steps["observation"].clone()

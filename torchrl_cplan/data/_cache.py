@@ -43,8 +43,11 @@ def cache_dir(dataset_id: str, root: Path | None = None) -> Path:
     return root / dataset_id
 
 
-def read_cache(path: Path, fingerprint: dict) -> tuple[TensorDictBase, dict] | None:
-    """Opens a complete cache entry whose source fingerprint matches, else returns None (the caller rebuilds)."""
+def read_cache(path: Path, fingerprint: dict | None) -> tuple[TensorDictBase, dict] | None:
+    """Opens a complete cache entry whose source fingerprint matches, else returns None (the caller rebuilds).
+
+    ``fingerprint=None`` accepts any complete entry of the current format (the source is gone).
+    """
     meta_file = path / _META
     if not meta_file.is_file():
         return None
@@ -54,7 +57,7 @@ def read_cache(path: Path, fingerprint: dict) -> tuple[TensorDictBase, dict] | N
     except (OSError, json.JSONDecodeError):
         warnings.warn(f"Ignoring unreadable cache metadata {meta_file}; the cache is rebuilt.", stacklevel=3)
         return None
-    if meta.get("format_version") != FORMAT_VERSION or meta.get("fingerprint") != fingerprint:
+    if meta.get("format_version") != FORMAT_VERSION or fingerprint not in (None, meta.get("fingerprint")):
         return None
     try:
         data = TensorDict.load_memmap(path / _DATA)

@@ -138,28 +138,31 @@ def _episodes_h5py(data_path: Path, total_episodes: int):
     except OSError as err:
         raise ValueError(f"Cannot open Minari HDF5 file {file_path} (corrupt or truncated?): {err}") from err
 
-    def read(group, key):
-        where = f"{file_path}:{group.name}/{key}"
-        if key not in group:
-            raise ValueError(f"Minari HDF5 file {file_path} has no key {group.name}/{key}.")
-        node = group[key]
+    def read(group_id, key: str, where: str):
+        # h5py's low-level API: about 3x less overhead per dataset than ``group[key][()]`` (many short episodes)
         try:
-            if isinstance(node, h5py.Group):
-                return {k: read(node, k) for k in node.keys()}
-            return node[()]
-        except (OSError, RuntimeError, KeyError) as err:
-            raise ValueError(f"Cannot read {where} (corrupt or truncated file?): {err}") from err
+            node = h5py.h5o.open(group_id, key.encode())
+        except (KeyError, OSError, RuntimeError) as err:
+            raise ValueError(f"Minari HDF5 file {file_path} has no readable key {where}/{key}: {err}") from err
+        try:
+            if isinstance(node, h5py.h5g.GroupID):
+                return {name.decode(): read(node, name.decode(), f"{where}/{key}") for name in node}
+            out = np.empty(node.shape, node.dtype)
+            node.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+            return out
+        except (OSError, RuntimeError, KeyError, TypeError) as err:
+            raise ValueError(f"Cannot read {file_path}:{where}/{key} (corrupt or truncated file?): {err}") from err
 
     with handle:
         for i in range(total_episodes):
-            name = f"episode_{i}"
+            name = f"/episode_{i}"
             try:
-                group = handle[name]
+                group_id = h5py.h5g.open(handle.id, name.encode())
             except (KeyError, OSError, RuntimeError) as err:
-                raise ValueError(f"Minari HDF5 file {file_path} has no readable key /{name}: {err}") from err
-            episode = {"id": i, "where": f"{file_path}:/{name}"}
+                raise ValueError(f"Minari HDF5 file {file_path} has no readable key {name}: {err}") from err
+            episode = {"id": i, "where": f"{file_path}:{name}"}
             for key in ("observations", "actions", "rewards", "terminations", "truncations"):
-                episode[key] = read(group, key)
+                episode[key] = read(group_id, key, name)
             yield episode
 
 

@@ -28,6 +28,7 @@ Episode table (``E`` episodes): ``episode`` (id), ``start`` (first step row), ``
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -176,6 +177,13 @@ def _check_obs_dim(data: OfflineDataset, expected_obs_dim: int | None, where: Pa
         )
 
 
+def _from_cache(dataset_id: str, entry: Path, found, expected_obs_dim: int | None) -> OfflineDataset:
+    td, meta = found
+    data = OfflineDataset(td["steps"], td["episodes"], dataset_id, meta.get("minari_metadata"), entry)
+    _check_obs_dim(data, expected_obs_dim, entry)
+    return data
+
+
 def load_dataset(
     dataset_id: str,
     *,
@@ -189,6 +197,7 @@ def load_dataset(
 
     A dataset that is not present locally fails at once (no network access unless ``download=True``, and then a
     connectivity probe bounded to two seconds comes first) with a message that says how to generate or download it.
+    A cache entry whose Minari source has been deleted is still opened, with a warning.
 
     Args:
         dataset_id (str): a Minari dataset id (``"mujoco/hopper/medium-v0"``, looked up under
@@ -214,16 +223,20 @@ def load_dataset(
         >>> data.steps["next", "reward"].shape  # doctest: +SKIP
         torch.Size([1000000, 1])
     """
-    data_path = _minari_io.locate_minari_dataset(dataset_id, download=download)
-    fingerprint = _minari_io.source_fingerprint(data_path)
     entry = _cache.cache_dir(dataset_id, None if cache_root is None else Path(cache_root))
+    try:
+        data_path = _minari_io.locate_minari_dataset(dataset_id, download=download)
+    except FileNotFoundError:
+        found = _cache.read_cache(entry, None) if cache and not rebuild else None
+        if found is None:
+            raise
+        warnings.warn(f"Minari source of {dataset_id!r} not found; using its cache {entry} unverified.", stacklevel=2)
+        return _from_cache(dataset_id, entry, found, expected_obs_dim)
+    fingerprint = _minari_io.source_fingerprint(data_path)
     if cache and not rebuild:
         found = _cache.read_cache(entry, fingerprint)
         if found is not None:
-            td, meta = found
-            data = OfflineDataset(td["steps"], td["episodes"], dataset_id, meta.get("minari_metadata"), entry)
-            _check_obs_dim(data, expected_obs_dim, entry)
-            return data
+            return _from_cache(dataset_id, entry, found, expected_obs_dim)
     arrays, metadata = _minari_io.read_minari_steps(data_path, expected_obs_dim=expected_obs_dim)
     data = OfflineDataset.from_arrays(arrays, dataset_id, metadata)
     if not cache:
