@@ -1,0 +1,269 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.objectives import SoftUpdate
+
+from torchrl_cplan import (
+    ConsistencyPrecond,
+    EDMLoss,
+    EDMPrecond,
+    GuidedConsistencyDistillationLoss,
+    InverseDynamics,
+    InverseDynamicsLoss,
+    TemporalUnet,
+)
+
+C, H, D = 2, 6, 3
+
+
+def windows(batch=8, nested=False):
+    td = TensorDict(
+        {"observation": torch.randn(batch, C + H, D), "return_to_go": torch.rand(batch, 1),
+         "mask": torch.ones(batch, C + H, dtype=torch.bool)},
+        [batch],
+    )
+    if nested:
+        td = TensorDict({"data": td}, [batch])
+    return td
+
+
+def teacher_and_student():
+    teacher = EDMPrecond(TemporalUnet(obs_dim=D, dim=8, dim_mults=(1, 2)))
+    return teacher, ConsistencyPrecond.from_teacher(teacher)
+
+
+class OracleDenoiser(nn.Module):
+    """Returns the clean window exactly on the rows that carry a loss and garbage elsewhere."""
+
+    obs_dim = D
+    sigma_data = 0.5
+
+    def __init__(self, x0, garbage_rows):
+        super().__init__()
+        self.x0, self.garbage_rows, self.inputs, self.drop_masks = x0, garbage_rows, [], []
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def loss_weight(self, sigma):
+        return (sigma**2 + 0.25) / (0.5 * sigma) ** 2
+
+    def forward(self, x, sigma, return_to_go=None, drop_mask=None):
+        self.inputs.append(x.detach().clone())
+        self.drop_masks.append(drop_mask)
+        out = self.x0.clone()
+        out[self.garbage_rows] = 1e3
+        return out + 0 * self.dummy
+
+
+class TestEDMLoss:
+    def test_keys_scalar_and_gradients(self):
+        teacher, _ = teacher_and_student()
+        loss = EDMLoss(teacher, history_length=C)
+        out = loss(windows())
+        assert set(out.keys()) == {"loss_edm", "denoising_mse", "sigma_mean"}
+        assert all(k.startswith("loss") for k in out.keys() if "loss" in k)
+        assert out["loss_edm"].shape == ()
+        out["loss_edm"].backward()
+        assert all(p.grad is not None for p in teacher.parameters())
+
+    def test_history_and_padding_carry_no_loss(self):
+        td = windows()
+        td["mask"][:, -2:] = False  # padded tail
+        x0 = td["observation"]
+        rows = torch.zeros(8, C + H, dtype=torch.bool)
+        rows[:, : C + 1] = True
+        rows[:, -2:] = True
+        oracle = OracleDenoiser(x0, rows)
+        out = EDMLoss(oracle, history_length=C)(td)
+        assert out["loss_edm"].item() == 0.0
+        # The history (C rows and the current state) is written into the noisy input.
+        assert torch.equal(oracle.inputs[0][:, : C + 1], x0[:, : C + 1])
+        assert not torch.equal(oracle.inputs[0][:, C + 1:], x0[:, C + 1:])
+        # An error on a planned valid row is counted.
+        rows[:, -3] = True
+        assert EDMLoss(OracleDenoiser(x0, rows), history_length=C)(td)["loss_edm"].item() > 0
+
+    @pytest.mark.parametrize("p", [0.0, 1.0])
+    def test_condition_dropout(self, p):
+        oracle = OracleDenoiser(torch.zeros(8, C + H, D), torch.zeros(8, C + H, dtype=torch.bool))
+        EDMLoss(oracle, history_length=C, p_uncond=p)(windows())
+        assert bool((oracle.drop_masks[0] == bool(p)).all())
+
+    def test_condition_dropout_rate(self):
+        oracle = OracleDenoiser(torch.zeros(4000, C + H, D), torch.zeros(4000, C + H, dtype=torch.bool))
+        EDMLoss(oracle, history_length=C, p_uncond=0.25)(windows(4000))
+        assert abs(oracle.drop_masks[0].float().mean().item() - 0.25) < 0.03
+
+    def test_reduction_none_and_nested_keys(self):
+        teacher, _ = teacher_and_student()
+        loss = EDMLoss(teacher, history_length=C, reduction="none")
+        loss.set_keys(observation=("data", "observation"), return_to_go=("data", "return_to_go"), mask=("data", "mask"))
+        assert loss(windows(5, nested=True))["loss_edm"].shape == (5,)
+
+    def test_bad_input(self):
+        loss = EDMLoss(teacher_and_student()[0], history_length=C)
+        td = windows()
+        with pytest.raises(KeyError, match="return_to_go"):
+            loss(td.exclude("return_to_go"))
+        with pytest.raises(ValueError, match="observation"):
+            loss(td.set("observation", torch.randn(8, C + H, D + 1)))
+        td = windows()
+        td["observation"][0, 3, 1] = float("inf")
+        with pytest.raises(ValueError, match="NaN or inf"):
+            loss(td)
+        with pytest.raises(ValueError, match="return_to_go"):
+            loss(windows().set("return_to_go", torch.rand(8, 2)))
+        with pytest.raises(ValueError, match="mask"):
+            loss(windows().set("mask", torch.ones(8, C + H - 1, dtype=torch.bool)))
+        with pytest.raises(ValueError, match="history_length"):
+            EDMLoss(teacher_and_student()[0], history_length=C + H)(windows())
+
+    def test_loss_falls(self):
+        torch.manual_seed(0)
+        teacher, _ = teacher_and_student()
+        loss = EDMLoss(teacher, history_length=C)
+        opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
+        td = windows(32)
+        td["observation"] = td["observation"] * 0.3 + torch.linspace(-1, 1, C + H)[None, :, None]
+
+        def evaluate():
+            torch.manual_seed(123)
+            return sum(loss(td)["loss_edm"].item() for _ in range(10))
+
+        before = evaluate()
+        for _ in range(300):
+            opt.zero_grad()
+            loss(td)["loss_edm"].backward()
+            opt.step()
+        assert evaluate() < 0.5 * before
+
+
+class TestInverseDynamicsLoss:
+    def transitions(self, batch=16):
+        return TensorDict({"observation": torch.randn(batch, 4), ("next", "observation"): torch.randn(batch, 4),
+                           "action": torch.rand(batch, 2) * 2 - 1}, [batch])
+
+    def test_keys_value_and_gradients(self):
+        h = InverseDynamics(obs_dim=4, action_dim=2)
+        loss = InverseDynamicsLoss(h)
+        td = self.transitions()
+        out = loss(td)
+        expected = (h(td["observation"], td["next", "observation"]) - td["action"]).pow(2).mean()
+        torch.testing.assert_close(out["loss_inverse_dynamics"], expected)
+        out["loss_inverse_dynamics"].backward()
+        assert all(p.grad is not None for p in h.parameters())
+
+    def test_reduction_none_nested_keys_and_errors(self):
+        loss = InverseDynamicsLoss(InverseDynamics(obs_dim=4, action_dim=2), reduction="none")
+        loss.set_keys(observation=("data", "obs"), next_observation=("data", "next_obs"), action=("data", "act"))
+        td = self.transitions(6)
+        nested = TensorDict({"data": {"obs": td["observation"], "next_obs": td["next", "observation"], "act": td["action"]}}, [6])
+        assert loss(nested)["loss_inverse_dynamics"].shape == (6,)
+        with pytest.raises(KeyError, match="act"):
+            loss(nested.exclude(("data", "act")))
+        with pytest.raises(ValueError, match="act"):
+            loss(nested.set(("data", "act"), torch.rand(6, 3)))
+
+    def test_loss_falls(self):
+        torch.manual_seed(0)
+        h = InverseDynamics(obs_dim=4, action_dim=2, hidden_sizes=(64, 64))
+        loss = InverseDynamicsLoss(h)
+        td = self.transitions(64)
+        td["action"] = torch.tanh(td["next", "observation"][:, :2] - td["observation"][:, :2])
+        opt = torch.optim.Adam(h.parameters(), lr=1e-3)
+        before = loss(td)["loss_inverse_dynamics"].item()
+        for _ in range(300):
+            opt.zero_grad()
+            loss(td)["loss_inverse_dynamics"].backward()
+            opt.step()
+        assert loss(td)["loss_inverse_dynamics"].item() < 0.1 * before
+
+
+class TestGuidedConsistencyDistillationLoss:
+    def test_keys_and_gradients_student_only(self):
+        teacher, student = teacher_and_student()
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        SoftUpdate(loss, eps=0.95)
+        out = loss(windows())
+        assert set(out.keys()) == {"loss_consistency", "consistency_rmse", "guidance_scale_mean"}
+        assert out["loss_consistency"].shape == ()
+        out["loss_consistency"].backward()
+        params = list(loss.parameters())
+        assert len(params) == len(list(student.parameters()))
+        assert all(p.grad is not None for p in params)
+        assert all(p.grad is None for p in teacher.parameters())
+        assert all(t.grad is None for t in loss.teacher_network_params.values(True, True))
+        assert all(t.grad is None for t in loss.target_student_network_params.values(True, True))
+        teacher_ids = {id(t) for t in loss.teacher_network_params.values(True, True)}
+        assert not teacher_ids & {id(p) for p in params}
+
+    def test_soft_update_moves_target_by_one_minus_mu(self):
+        teacher, student = teacher_and_student()
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        updater = SoftUpdate(loss, eps=0.9)
+        with torch.no_grad():
+            for p in loss.parameters():
+                p.add_(torch.randn_like(p))
+        trainable = [k for k, v in loss.student_network_params.items(True, True) if v.requires_grad]
+        assert len(trainable) == len(list(loss.parameters()))
+        source = loss.student_network_params.clone().detach()
+        before = loss.target_student_network_params.clone().detach()
+        updater.step()
+        after = loss.target_student_network_params
+        for key in trainable:
+            value = before.get(key)
+            expected = value + (1 - 0.9) * (source.get(key) - value)
+            torch.testing.assert_close(after.get(key), expected, rtol=1e-6, atol=1e-7)
+
+    def test_history_inpainted_in_every_network_call(self):
+        teacher, student = teacher_and_student()
+        seen = []
+        for module in (teacher.model, student.model):
+            module.register_forward_pre_hook(lambda m, args: seen.append(args[0].detach().clone()))
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        td = windows(4)
+        loss(td)
+        # Teacher Heun (2 batched CFG calls), target, student: 4 calls, each with the c_in-scaled history.
+        assert len(seen) == 4
+        hist = td["observation"][:, : C + 1]
+        for x_in in seen:
+            ratio = x_in[: 4, : C + 1] / hist  # c_in(t) * history, same per sample
+            assert torch.allclose(ratio, ratio[:, :1, :1].expand_as(ratio), rtol=1e-4)
+
+    def test_euler_solver_and_reduction_none_and_nested_keys(self):
+        teacher, student = teacher_and_student()
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, solver="euler",
+                                                 distance="pseudo_huber", reduction="none", num_scales=10)
+        loss.set_keys(observation=("data", "observation"), return_to_go=("data", "return_to_go"), mask=("data", "mask"))
+        out = loss(windows(5, nested=True))
+        assert out["loss_consistency"].shape == (5,) and bool((out["loss_consistency"] >= 0).all())
+
+    def test_bad_arguments(self):
+        teacher, student = teacher_and_student()
+        with pytest.raises(ValueError, match="solver"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, solver="rk4")
+        with pytest.raises(ValueError, match="guidance_scale_min"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, guidance_scale_min=2, guidance_scale_max=1)
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C)
+        with pytest.raises(KeyError, match="observation"):
+            loss(windows().exclude("observation"))
+
+    def test_loss_falls(self):
+        torch.manual_seed(0)
+        teacher, student = teacher_and_student()
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        updater = SoftUpdate(loss, eps=0.95)
+        opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+        td = windows(32)
+
+        def evaluate():
+            torch.manual_seed(7)
+            return sum(loss(td)["loss_consistency"].item() for _ in range(10))
+
+        before = evaluate()
+        for _ in range(200):
+            opt.zero_grad()
+            loss(td)["loss_consistency"].backward()
+            opt.step()
+            updater.step()
+        assert evaluate() < 0.75 * before
