@@ -267,3 +267,26 @@ class TestGuidedConsistencyDistillationLoss:
             opt.step()
             updater.step()
         assert evaluate() < 0.75 * before
+
+
+@pytest.mark.parametrize("make_loss", ["edm", "consistency"])
+def test_goal_conditioned_last_row_is_known(make_loss):
+    teacher, student = teacher_and_student()
+    seen = []
+    for module in (teacher.model, student.model):
+        module.register_forward_pre_hook(lambda m, args: seen.append(args[0].detach().clone()))
+    if make_loss == "edm":
+        loss = EDMLoss(teacher, history_length=C, goal_conditioned=True)
+    else:
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, goal_conditioned=True, num_scales=10)
+    td = windows(4)
+    loss(td)
+    last = td["observation"][:, -1]
+    for x_in in seen:
+        ratio = x_in[:4, -1] / last  # c_in(t) * last state
+        assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio), rtol=1e-4)
+    # and the last row carries no loss: an oracle exact everywhere else scores zero
+    rows = torch.zeros(4, C + H, dtype=torch.bool)
+    rows[:, : C + 1] = True
+    rows[:, -1] = True
+    assert EDMLoss(OracleDenoiser(td["observation"], rows), history_length=C, goal_conditioned=True)(td)["loss_edm"].item() == 0

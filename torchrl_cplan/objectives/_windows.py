@@ -5,12 +5,14 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_cplan._utils import check_finite, check_trailing_shape, get_entry
+from torchrl_cplan.modules.samplers import inpaint_history
 
 
 def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
     """Returns ``(x0 [*B, L, D], return_to_go [*B, 1], loss_mask [*B, L])`` with shapes and values checked.
 
-    ``loss_mask`` is the per-step ``mask`` (all True when absent) with the history rows ``0..C`` switched off.
+    ``loss_mask`` is the per-step ``mask`` (all True when absent) with the known rows switched off: the history
+    rows ``0..C`` and, for a goal-conditioned loss, the last row.
     """
     keys = loss.tensor_keys
     x0 = get_entry(tensordict, keys.observation)
@@ -35,8 +37,19 @@ def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
         mask = torch.ones(x0.shape[:-1], dtype=torch.bool, device=x0.device)
     elif mask.shape != x0.shape[:-1]:
         raise ValueError(f"{keys.mask!r} must have shape {list(x0.shape[:-1])}, found {list(mask.shape)}.")
-    planned = torch.arange(length, device=x0.device) > loss.history_length
+    rows = torch.arange(length, device=x0.device)
+    planned = rows > loss.history_length
+    if loss.goal_conditioned:
+        planned = planned & (rows < length - 1)
     return x0, return_to_go.to(x0.dtype), mask.bool() & planned
+
+
+def write_known(x: torch.Tensor, x0: torch.Tensor, history_length: int, goal_conditioned: bool) -> torch.Tensor:
+    """Writes the known rows of the clean window ``x0`` into ``x``: rows ``0..C`` and, with a goal, the last row."""
+    x = inpaint_history(x, x0[..., : history_length + 1, :])
+    if goal_conditioned:
+        x = torch.cat([x[..., :-1, :], x0[..., -1:, :]], dim=-2)
+    return x
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

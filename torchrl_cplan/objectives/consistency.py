@@ -10,8 +10,8 @@ from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
-from torchrl_cplan.modules.samplers import guided_denoise, inpaint_history
-from torchrl_cplan.objectives._windows import masked_mean, read_windows
+from torchrl_cplan.modules.samplers import guided_denoise
+from torchrl_cplan.objectives._windows import masked_mean, read_windows, write_known
 
 
 class GuidedConsistencyDistillationLoss(LossModule):
@@ -35,6 +35,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         solver: ``"heun"`` or ``"euler"``, the teacher ODE step.
         distance: ``"l2"`` (squared L2, the paper's) or ``"pseudo_huber"`` (Song & Dhariwal 2023).
         huber_c: the pseudo-Huber constant, on the per-element RMS scale.
+        goal_conditioned: the last row is known too (see :class:`~torchrl_cplan.objectives.EDMLoss`).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
 
     Input keys are those of :class:`~torchrl_cplan.objectives.EDMLoss`. Output: ``loss_consistency`` and the
@@ -76,6 +77,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         solver: str = "heun",
         distance: str = "l2",
         huber_c: float = 0.00054,
+        goal_conditioned: bool = False,
         reduction: str = "mean",
     ):
         super().__init__()
@@ -94,6 +96,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         self.num_scales = int(num_scales)
         self.guidance_scale_min, self.guidance_scale_max = float(guidance_scale_min), float(guidance_scale_max)
         self.solver, self.distance, self.huber_c = solver, distance, float(huber_c)
+        self.goal_conditioned = bool(goal_conditioned)
         self.reduction = reduction
         self.register_buffer("sigmas", karras_sigmas(num_scales, teacher.sigma_min, teacher.sigma_max))
 
@@ -112,11 +115,11 @@ class GuidedConsistencyDistillationLoss(LossModule):
     def out_keys(self) -> list[str]:
         return ["loss_consistency", "consistency_rmse", "guidance_scale_mean"]
 
-    def _teacher_step(self, x, t_cur, t_next, return_to_go, w, history):
+    def _teacher_step(self, x, t_cur, t_next, return_to_go, w, x0):
         """One guided ODE step of the teacher from ``t_cur`` to ``t_next`` (per-sample ``[*B]`` times)."""
 
         def derivative(y, t):
-            y = inpaint_history(y, history)
+            y = self._known(y, x0)
             return (y - guided_denoise(self.teacher_network, y, t, return_to_go, w)) / append_dims(t, y.ndim)
 
         dt = append_dims(t_next - t_cur, x.ndim)
@@ -124,22 +127,24 @@ class GuidedConsistencyDistillationLoss(LossModule):
         x_next = x + dt * d
         if self.solver == "heun":
             x_next = x + dt * (d + derivative(x_next, t_next)) / 2
-        return inpaint_history(x_next, history)
+        return self._known(x_next, x0)
+
+    def _known(self, x, x0):
+        return write_known(x, x0, self.history_length, self.goal_conditioned)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x0, return_to_go, loss_mask = read_windows(self, tensordict, self.teacher_network.obs_dim)
         batch_shape, device, dtype = x0.shape[:-2], x0.device, x0.dtype
-        history = x0[..., : self.history_length + 1, :]
         # Algorithm 1, line 4: n ~ U{1..N-1} (0-based here: t_n = sigmas[n], t_{n+1} = sigmas[n + 1]); w ~ U[w_min, w_max].
         n = torch.randint(0, self.num_scales - 1, batch_shape, device=device)
         t_n, t_next = self.sigmas[n].to(dtype), self.sigmas[n + 1].to(dtype)
         w = torch.empty(batch_shape, device=device, dtype=dtype).uniform_(self.guidance_scale_min, self.guidance_scale_max)
         # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
-        x_next = inpaint_history(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), history)
+        x_next = self._known(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), x0)
         with torch.no_grad():
             # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
             with self.teacher_network_params.to_module(self.teacher_network):
-                x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, history)
+                x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, x0)
             with self.target_student_network_params.to_module(self.student_network):
                 target = self.student_network(x_hat, t_n, return_to_go=return_to_go, guidance_scale=w)
         with self.student_network_params.to_module(self.student_network):

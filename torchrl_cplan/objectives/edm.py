@@ -10,8 +10,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import append_dims, check_finite
 from torchrl_cplan.modules.edm import EDMPrecond
-from torchrl_cplan.modules.samplers import inpaint_history
-from torchrl_cplan.objectives._windows import read_windows, masked_mean
+from torchrl_cplan.objectives._windows import masked_mean, read_windows, write_known
 
 
 class EDMLoss(LossModule):
@@ -27,6 +26,8 @@ class EDMLoss(LossModule):
         history_length: C, the number of history rows before the current state.
         p_uncond: p, the probability of dropping the condition.
         P_mean, P_std: the log-normal training noise distribution.
+        goal_conditioned: also treat the last row as known (Diffuser's maze2d goal conditioning): it is written into
+            the noisy input like the history and carries no loss, so that a planner may write a goal there.
         reduction: ``"mean"``, ``"sum"`` or ``"none"`` (keeps the batch shape).
 
     Input keys (see :class:`_AcceptedKeys`): ``observation [*B, C+H, obs_dim]`` (normalised states, row C the
@@ -68,6 +69,7 @@ class EDMLoss(LossModule):
         p_uncond: float = 0.25,
         P_mean: float = -1.2,
         P_std: float = 1.2,
+        goal_conditioned: bool = False,
         reduction: str = "mean",
     ):
         super().__init__()
@@ -81,6 +83,7 @@ class EDMLoss(LossModule):
         self.history_length = int(history_length)
         self.p_uncond = float(p_uncond)
         self.P_mean, self.P_std = float(P_mean), float(P_std)
+        self.goal_conditioned = bool(goal_conditioned)
         self.reduction = reduction
 
     @property
@@ -98,7 +101,7 @@ class EDMLoss(LossModule):
         # EDM's training noise distribution: ln(sigma) ~ N(P_mean, P_std^2).
         sigma = (torch.randn(batch_shape, device=x0.device) * self.P_std + self.P_mean).exp().to(x0.dtype)
         x = x0 + append_dims(sigma, x0.ndim) * torch.randn_like(x0)
-        x = inpaint_history(x, x0[..., : self.history_length + 1, :])
+        x = write_known(x, x0, self.history_length, self.goal_conditioned)
         # Classifier-free guidance: drop the condition with probability p (eq. 4's beta ~ Bern(p)).
         drop_mask = torch.rand(batch_shape, device=x0.device) < self.p_uncond
         denoised = self.denoiser(x, sigma, return_to_go=return_to_go, drop_mask=drop_mask)

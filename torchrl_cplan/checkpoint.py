@@ -1,0 +1,146 @@
+"""Checkpoints: one file holds everything needed to rebuild the networks, the normaliser and a planner.
+
+Layout of the dictionary written by :func:`save_checkpoint` (``format = "torchrl_cplan/1"``)::
+
+    model             network configuration, see :func:`model_config` (enough to rebuild every network)
+    normalizer        Normalizer state_dict (shared by the data and the planner)
+    return_stats      the return-to-go normalisation of the data (gamma, truncation, min, max)
+    teacher           EDMPrecond state_dict used for sampling (the EMA weights)
+    inverse_dynamics  InverseDynamics state_dict used for acting (the EMA weights)
+    student           ConsistencyPrecond state_dict used for sampling (optional, after distillation)
+    dataset           where the data came from (id, task, ...)
+    config            the resolved training configuration
+    training          what a trainer needs to resume exactly (raw weights, optimisers, step, RNG states)
+
+Writes are atomic: a temporary file in the same folder, flushed, then renamed over the target.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from torchrl_cplan.modules import ConsistencyPrecond, EDMPrecond, InverseDynamics, TemporalUnet
+
+FORMAT = "torchrl_cplan/1"
+
+
+def model_config(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    history_length: int,
+    horizon: int,
+    dim: int = 32,
+    dim_mults: Sequence[int] = (1, 2, 4),
+    kernel_size: int = 5,
+    inverse_dynamics_hidden: Sequence[int] = (256, 256),
+    action_low: Sequence[float] | float = -1.0,
+    action_high: Sequence[float] | float = 1.0,
+    sigma_data: float = 0.5,
+    sigma_min: float = 0.002,
+    sigma_max: float = 80.0,
+) -> dict[str, Any]:
+    """The ``model`` section of a checkpoint: plain python values only."""
+
+    def as_list(v):
+        return [float(a) for a in torch.as_tensor(v, dtype=torch.float64).expand(action_dim).tolist()]
+
+    return {
+        "obs_dim": int(obs_dim),
+        "action_dim": int(action_dim),
+        "history_length": int(history_length),
+        "horizon": int(horizon),
+        "unet": {"dim": int(dim), "dim_mults": [int(m) for m in dim_mults], "kernel_size": int(kernel_size)},
+        "inverse_dynamics": {
+            "hidden_sizes": [int(h) for h in inverse_dynamics_hidden],
+            "action_low": as_list(action_low),
+            "action_high": as_list(action_high),
+        },
+        "edm": {"sigma_data": float(sigma_data), "sigma_min": float(sigma_min), "sigma_max": float(sigma_max)},
+    }
+
+
+def _unet(cfg: dict, guidance_conditioned: bool) -> TemporalUnet:
+    u = cfg["unet"]
+    return TemporalUnet(
+        obs_dim=cfg["obs_dim"], dim=u["dim"], dim_mults=tuple(u["dim_mults"]), kernel_size=u["kernel_size"],
+        guidance_conditioned=guidance_conditioned,
+    )
+
+
+def build_teacher(cfg: dict) -> EDMPrecond:
+    """A fresh :class:`EDMPrecond` over a :class:`TemporalUnet` from a ``model`` config."""
+    return EDMPrecond(_unet(cfg, False), **cfg["edm"])
+
+
+def build_student(cfg: dict) -> ConsistencyPrecond:
+    """A fresh :class:`ConsistencyPrecond` (guidance-conditioned network) from a ``model`` config."""
+    return ConsistencyPrecond(_unet(cfg, True), **cfg["edm"])
+
+
+def build_inverse_dynamics(cfg: dict) -> InverseDynamics:
+    """A fresh :class:`InverseDynamics` from a ``model`` config."""
+    h = cfg["inverse_dynamics"]
+    return InverseDynamics(
+        cfg["obs_dim"], cfg["action_dim"], hidden_sizes=h["hidden_sizes"],
+        action_low=torch.tensor(h["action_low"]), action_high=torch.tensor(h["action_high"]),
+    )
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Writes ``payload`` (plus ``format``) to ``path`` atomically; an existing file is replaced only when done."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, **payload}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(
+    path: str | os.PathLike, map_location: str | torch.device = "cpu", require: Sequence[str] = ("model",)
+) -> dict[str, Any]:
+    """Reads a checkpoint, checking that it is one of ours and holds the sections in ``require``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No checkpoint at {str(path)!r}.")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        raise ValueError(f"Checkpoint {str(path)!r} cannot be read ({type(err).__name__}: {err}).") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{str(path)!r} is not a torchrl_cplan checkpoint (expected format {FORMAT!r}).")
+    missing = [key for key in require if key not in payload]
+    if missing:
+        raise ValueError(f"Checkpoint {str(path)!r} lacks the section(s) {missing}; found {sorted(payload)}.")
+    return payload
+
+
+def load_state(module: torch.nn.Module, state_dict: dict, name: str, path: str | os.PathLike = "") -> None:
+    """``module.load_state_dict`` with an error that names the network, the file and the mismatching shapes."""
+    own = module.state_dict()
+    problems = [
+        f"{k}: checkpoint {list(v.shape)} vs network {list(own[k].shape)}"
+        for k, v in state_dict.items() if k in own and hasattr(v, "shape") and v.shape != own[k].shape
+    ]
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    if problems or missing or unexpected:
+        raise ValueError(
+            f"The {name} weights in {str(path)!r} do not fit the network: shape mismatches {problems[:5]}, "
+            f"missing {missing[:5]}, unexpected {unexpected[:5]}."
+        )
+    module.load_state_dict(state_dict)
