@@ -100,6 +100,7 @@ class TestHeunSampler:
 def exact_consistency(x, t, return_to_go=None, guidance_scale=None, eps=0.002):
     """The exact consistency function for data N(0, SD^2 I): x_t -> x_eps along the probability flow ODE."""
     t = torch.as_tensor(t, dtype=x.dtype)
+    t = t.reshape(*t.shape, *(1,) * (x.ndim - t.ndim))
     return x * torch.sqrt((eps**2 + SD**2) / (t**2 + SD**2))
 
 
@@ -114,8 +115,9 @@ class TestConsistencySampler:
         calls = []
 
         def f(x, t, return_to_go=None, guidance_scale=None):
-            calls.append((float(t), guidance_scale))
-            return 0.5 * x + t
+            assert t.shape == x.shape[:-2]  # a per-sample tensor of noise levels
+            calls.append((t[0].item(), guidance_scale))
+            return 0.5 * x + t[:, None, None]
 
         x_T = 80 * torch.randn(2, 4, 3)
         out = consistency_sampler(f, x_T, times, guidance_scale=0.7, generator=torch.Generator().manual_seed(3), sigma_min=eps)

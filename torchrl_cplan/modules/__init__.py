@@ -9,10 +9,14 @@ from torchrl_cplan.modules.samplers import (
     heun_sampler,
     inpaint_history,
 )
+from torchrl_cplan.modules.planner import TrajectoryPlanner
+from torchrl_cplan.modules.planner_samplers import ConsistencyPlanSampler, HeunPlanSampler
 from torchrl_cplan.modules.unet import TemporalUnet
 
 __all__ = [
+    "ConsistencyPlanSampler",
     "ConsistencyPrecond",
+    "HeunPlanSampler",
     "EDMPrecond",
     "FourierFeatures",
     "GuidanceEmbedding",
@@ -20,6 +24,7 @@ __all__ = [
     "NoiseEmbedding",
     "ReturnEmbedding",
     "TemporalUnet",
+    "TrajectoryPlanner",
     "consistency_sampler",
     "consistency_times",
     "guided_denoise",

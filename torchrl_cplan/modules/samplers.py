@@ -62,6 +62,11 @@ def guided_denoise(
     return cond + w * (cond - uncond)
 
 
+def _full_sigma(sigma: float, x: torch.Tensor) -> torch.Tensor:
+    """A per-sample noise level ``[*B]`` (a tensor, so that a compiled denoiser does not specialise on floats)."""
+    return torch.full(x.shape[:-2], sigma, dtype=x.dtype, device=x.device)
+
+
 def _as_levels(sigmas: Sequence[float] | torch.Tensor, name: str) -> list[float]:
     levels = [float(s) for s in (sigmas.detach().flatten().tolist() if torch.is_tensor(sigmas) else sigmas)]
     if not levels:
@@ -116,7 +121,8 @@ def heun_sampler(
 
     def derivative(y: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
         y = inpaint(y)
-        return y, (y - guided_denoise(denoiser, y, sigma, return_to_go, guidance_scale)) / sigma
+        sigma_t = _full_sigma(sigma, y)
+        return y, (y - guided_denoise(denoiser, y, sigma_t, return_to_go, guidance_scale)) / sigma
 
     num_steps = len(levels) - 1
     for t_cur, t_next in zip(levels[:-1], levels[1:]):
@@ -175,11 +181,11 @@ def consistency_sampler(
     kwargs = {"return_to_go": return_to_go}
     if guidance_scale is not None:
         kwargs["guidance_scale"] = guidance_scale
-    x = model(inpaint(x), levels[0], **kwargs)
+    x = model(inpaint(x), _full_sigma(levels[0], x), **kwargs)
     for t in levels[1:]:
         z = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         x = x + math.sqrt(t**2 - eps**2) * z
-        x = model(inpaint(x), t, **kwargs)
+        x = model(inpaint(x), _full_sigma(t, x), **kwargs)
     return inpaint(x)
 
 

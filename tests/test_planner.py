@@ -1,0 +1,261 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv
+
+from torchrl_cplan import TrajectoryPlanner
+from torchrl_cplan.checkpoint import (
+    build_inverse_dynamics,
+    build_student,
+    build_teacher,
+    model_config,
+    save_checkpoint,
+)
+from torchrl_cplan.data import Normalizer
+from torchrl_cplan.modules import ConsistencyPlanSampler, HeunPlanSampler
+
+OBS, ACT, C, H = 11, 3, 4, 8
+
+
+def make_parts(seed=0):
+    torch.manual_seed(seed)
+    cfg = model_config(OBS, ACT, history_length=C, horizon=H, dim=8, dim_mults=(1, 2), inverse_dynamics_hidden=(32,))
+    normalizer = Normalizer.fit(torch.randn(500, OBS) * 2 + 1)
+    return cfg, build_teacher(cfg), build_student(cfg), build_inverse_dynamics(cfg), normalizer
+
+
+def make_planner(method="cp", num_steps=2, **kwargs):
+    cfg, teacher, student, h, normalizer = make_parts()
+    kwargs.setdefault("history_length", C)
+    kwargs.setdefault("horizon", H)
+    if method == "cp":
+        return TrajectoryPlanner.consistency(student, h, normalizer, num_steps=num_steps, **kwargs)
+    return TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=num_steps, **kwargs)
+
+
+def hopper(**kwargs):
+    return GymEnv("Hopper-v5", **kwargs)
+
+
+class Recorder(nn.Module):
+    """Wraps a network and records its inputs (a forward pre-hook on the raw network)."""
+
+    def __init__(self):
+        super().__init__()
+        self.inputs = []
+
+    def hook(self, module, args):
+        self.inputs.append(args[0].detach().clone())
+
+
+class TestTrajectoryPlanner:
+    def test_hopper_rollout_shapes_bounds_and_seed(self):
+        env = hopper()
+        planner = make_planner(action_spec=env.action_spec, seed=3)
+        env = TransformedEnv(env, planner.make_env_transforms())
+        env.set_seed(0)
+        first = env.rollout(50, planner, break_when_any_done=False)
+        assert first["action"].shape == (50, ACT)
+        low, high = env.action_spec.space.low, env.action_spec.space.high
+        assert bool(((first["action"] >= low) & (first["action"] <= high)).all())
+        assert torch.isfinite(first["action"]).all()
+        planner.set_seed(3)
+        env.set_seed(0)
+        again = env.rollout(50, planner, break_when_any_done=False)
+        assert torch.equal(first["action"], again["action"])
+        planner.set_seed(4)
+        env.set_seed(0)
+        assert not torch.equal(first["action"], env.rollout(50, planner, break_when_any_done=False)["action"])
+
+    @pytest.mark.parametrize("env_cls", [SerialEnv, ParallelEnv])
+    def test_batched_envs_with_partial_resets(self, env_cls):
+        # Different time limits per worker force resets at different steps.
+        makers = [lambda i=i: hopper(max_episode_steps=7 + 3 * i) for i in range(4)]
+        base = env_cls(4, makers) if env_cls is SerialEnv else env_cls(4, makers, mp_start_method="fork")
+        planner = make_planner(action_spec=base.action_spec, seed=0)
+        env = TransformedEnv(base, planner.make_env_transforms())
+        try:
+            env.set_seed(0)
+            rollout = env.rollout(50, planner, break_when_any_done=False)
+        finally:
+            env.close()
+        assert rollout.shape == (4, 50) and rollout["action"].shape == (4, 50, ACT)
+        history = rollout["observation_history"].reshape(4, 50, C + 1, OBS)
+        steps = rollout["step_count"][..., 0]
+        for i in range(4):
+            resets = (steps[i] == 0).nonzero().flatten().tolist()
+            assert len(resets) >= 3  # resets happened on this worker ...
+            for t in resets:  # ... and its history restarted: every row is the first observation
+                assert torch.equal(history[i, t], rollout["observation"][i, t].expand(C + 1, OBS).to(history.dtype))
+            t = resets[1] + 1
+            assert torch.equal(history[i, t, -1], rollout["observation"][i, t]) and torch.equal(
+                history[i, t, -2], rollout["observation"][i, t - 1])
+        # Worker time limits differ, so the reset steps differ across workers.
+        assert len({tuple((steps[i] == 0).nonzero().flatten().tolist()) for i in range(4)}) == 4
+
+    def test_collector(self):
+        planner = make_planner(seed=0)
+        collector = Collector(lambda: TransformedEnv(hopper(), planner.make_env_transforms()), planner,
+                              frames_per_batch=20, total_frames=40)
+        batches = [b for b in collector]
+        collector.shutdown()
+        assert len(batches) == 2 and batches[0]["action"].shape == (20, ACT)
+
+    @pytest.mark.parametrize("method", ["cp", "dd"])
+    def test_history_inpainted_before_every_call_and_after_the_last(self, method):
+        planner = make_planner(method, num_steps=3, return_plan=True)
+        rec = Recorder()
+        planner.denoiser.model.register_forward_pre_hook(rec.hook)
+        history = torch.randn(5, C + 1, OBS) * 2 + 1
+        td = planner(TensorDict({"observation_history": history.reshape(5, -1)}, [5]))
+        assert len(rec.inputs) == planner.network_calls
+        known = planner.normalizer.normalize(history)
+        for x_in in rec.inputs:
+            ratio = x_in[:5, : C + 1] / known  # the network sees c_in(t) * the clean normalised history
+            torch.testing.assert_close(ratio, ratio[:, :1, :1].expand_as(ratio), rtol=1e-4, atol=1e-5)
+        # The returned plan starts with the observed current state (environment units).
+        torch.testing.assert_close(td["plan"][:, 0], history[:, -1], rtol=1e-5, atol=1e-5)
+
+    def test_inverse_dynamics_gets_the_observed_current_state(self):
+        """Regression test: the authors' code fed the network's output at the current slot to h."""
+        planner = make_planner("cp")
+
+        class Garbage(nn.Module):  # a "consistency model" whose output is far from the history everywhere
+            obs_dim, sigma_min, sigma_max = OBS, 0.002, 80.0
+
+            def forward(self, x, sigma, **kwargs):
+                return torch.full_like(x, 100.0)
+
+        planner.denoiser = Garbage()
+        seen = []
+        planner.inverse_dynamics.register_forward_pre_hook(lambda m, args: seen.append(args))
+        history = torch.randn(3, C + 1, OBS)
+        planner(TensorDict({"observation_history": history.reshape(3, -1)}, [3]))
+        current, nxt = seen[0]
+        torch.testing.assert_close(current, planner.normalizer.normalize(history[:, -1]))
+        assert torch.equal(nxt, torch.full_like(nxt, 100.0))
+
+    def test_partial_history_is_repadded_with_the_first_state(self):
+        planner = make_planner("cp")
+        rec = Recorder()
+        planner.denoiser.model.register_forward_pre_hook(rec.hook)
+        history = torch.randn(2, C + 1, OBS)
+        zeros = history.clone()
+        zeros[0, : C - 1] = 0.0  # sample 0 is at step 1: only its last two rows are real
+        td = TensorDict({"observation_history": zeros.reshape(2, -1), "step_count": torch.tensor([[1], [C + 3]])}, [2])
+        planner(td)
+        known = planner.normalizer.normalize(history)
+        x_in = rec.inputs[0][:2, : C + 1]
+        c_in = x_in[1, 0, 0] / known[1, 0, 0]
+        expected0 = known[0, C - 1].expand(C, OBS)
+        torch.testing.assert_close(x_in[0, :C] / c_in, expected0, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(x_in[1] / c_in, known[1], rtol=1e-4, atol=1e-4)
+
+    def test_goal_written_into_the_last_row(self):
+        planner = make_planner("dd", num_steps=2, goal_key="desired_goal", goal_dims=[0, 1], return_plan=True)
+        history, goal = torch.randn(2, C + 1, OBS), torch.randn(2, 2)
+        td = planner(TensorDict({"observation_history": history.reshape(2, -1), "desired_goal": goal}, [2]))
+        torch.testing.assert_close(td["plan"][:, -1, :2], goal, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(td["plan"][:, -1, 2:], torch.zeros(2, OBS - 2), rtol=1e-5, atol=1e-5)
+
+    def test_per_call_target_return_and_guidance(self):
+        planner = make_planner("cp", seed=0)
+        history = torch.randn(2, (C + 1) * OBS)
+        a = planner(TensorDict({"observation_history": history}, [2]))["action"]
+        planner.set_seed(0)
+        b = planner(TensorDict({"observation_history": history, "target_return": torch.zeros(2, 1),
+                                "guidance_scale": torch.tensor([0.0, 3.0])}, [2]))["action"]
+        assert a.shape == b.shape and not torch.equal(a, b)
+
+    def test_state_dict_and_checkpoint_round_trip(self, tmp_path):
+        cfg, teacher, student, h, normalizer = make_parts(seed=1)
+        for p in student.parameters():
+            p.data.normal_(0, 0.2)
+        planner = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, seed=5,
+                                                guidance_scale=0.7)
+        history = TensorDict({"observation_history": torch.randn(3, (C + 1) * OBS)}, [3])
+        expected = planner(history.clone())["action"]
+        # state_dict into a fresh planner
+        _, _, student2, h2, _ = make_parts(seed=2)
+        fresh = TrajectoryPlanner.consistency(student2, h2, Normalizer.identity(OBS), history_length=C, horizon=H,
+                                              seed=5, guidance_scale=0.7)
+        fresh.load_state_dict(planner.state_dict())
+        torch.testing.assert_close(fresh(history.clone())["action"], expected)
+        # one checkpoint file, read in a "later process"
+        path = save_checkpoint(tmp_path / "ckpt.pt", {
+            "model": cfg, "student": student.state_dict(), "teacher": teacher.state_dict(),
+            "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict(), "planner": planner.config(),
+        })
+        loaded = TrajectoryPlanner.from_checkpoint(path, "cp", num_steps=2, seed=5)
+        torch.testing.assert_close(loaded(history.clone())["action"], expected)
+        assert TrajectoryPlanner.from_checkpoint(path, "dd", num_steps=3).network_calls == 5
+
+    def test_checkpoint_errors(self, tmp_path):
+        cfg, teacher, student, h, normalizer = make_parts()
+        with pytest.raises(FileNotFoundError, match="nope.pt"):
+            TrajectoryPlanner.from_checkpoint(tmp_path / "nope.pt")
+        path = save_checkpoint(tmp_path / "t.pt", {"model": cfg, "teacher": teacher.state_dict(),
+                                                   "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict()})
+        with pytest.raises(ValueError, match="student"):
+            TrajectoryPlanner.from_checkpoint(path, "cp")
+        bad_cfg = dict(cfg, obs_dim=OBS + 1)
+        path = save_checkpoint(tmp_path / "bad.pt", {"model": bad_cfg, "teacher": teacher.state_dict(),
+                                                     "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict()})
+        with pytest.raises(ValueError, match="teacher"):
+            TrajectoryPlanner.from_checkpoint(path, "dd")
+        (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+        with pytest.raises(ValueError, match="junk.pt"):
+            TrajectoryPlanner.from_checkpoint(tmp_path / "junk.pt")
+
+    def test_the_two_constructors_differ_only_in_the_sampler(self):
+        cfg, teacher, student, h, normalizer = make_parts()
+        cp = TrajectoryPlanner.consistency(student, h, normalizer, num_steps=2, history_length=C, horizon=H)
+        dd = TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=20, history_length=C, horizon=H)
+        assert isinstance(cp.sampler, ConsistencyPlanSampler) and isinstance(dd.sampler, HeunPlanSampler)
+        assert type(cp) is type(dd)
+        assert cp.inverse_dynamics is dd.inverse_dynamics and cp.normalizer is dd.normalizer
+        assert (cp.network_calls, dd.network_calls) == (2, 39)
+        same = ("horizon", "history_length", "target_return", "guidance_scale", "in_keys", "out_keys", "goal_key")
+        assert all(getattr(cp, k) == getattr(dd, k) for k in same)
+
+    def test_open_loop(self):
+        env = SerialEnv(2, hopper)
+        planner = make_planner("cp", action_spec=env.action_spec, seed=0)
+        calls = []
+        planner.denoiser.model.register_forward_pre_hook(lambda m, a: calls.append(1))
+        env = TransformedEnv(env, planner.make_env_transforms())
+        actor = planner.open_loop(4)
+        rollout = env.rollout(12, actor, break_when_any_done=False)
+        assert rollout["action"].shape == (2, 12, ACT)
+        assert not rollout["next", "done"].any()
+        assert len(calls) == 3 * planner.network_calls  # one plan every 4 steps (no episode ended in 12 steps)
+
+    def test_bad_input(self):
+        planner = make_planner("cp")
+        with pytest.raises(KeyError, match="make_env_transforms"):
+            planner(TensorDict({"observation": torch.randn(2, OBS)}, [2]))
+        with pytest.raises(ValueError, match="observation_history"):
+            planner(TensorDict({"observation_history": torch.randn(2, (C + 1) * (OBS + 1))}, [2]))
+        nan = torch.randn(2, (C + 1) * OBS)
+        nan[1, 3] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            planner(TensorDict({"observation_history": nan}, [2]))
+        with pytest.raises(ValueError, match="target_return"):
+            planner(TensorDict({"observation_history": torch.randn(2, (C + 1) * OBS),
+                                "target_return": torch.full((2, 1), 1.5)}, [2]))
+        with pytest.raises(ValueError, match="target_return"):
+            make_planner("cp", target_return=-0.1)
+
+    def test_unbatched_and_device_argument(self):
+        planner = make_planner("dd", num_steps=2, device="cpu", return_plan=True)
+        td = planner(TensorDict({"observation_history": torch.randn((C + 1) * OBS)}, []))
+        assert td["action"].shape == (ACT,) and td["plan"].shape == (H, OBS)
+        assert planner.device == torch.device("cpu")
+
+    @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+    def test_cuda(self):
+        planner = make_planner("cp", device="cuda", seed=0)
+        td = planner(TensorDict({"observation_history": torch.randn(2, (C + 1) * OBS)}, [2]))
+        assert td["action"].device.type == "cuda"

@@ -1,0 +1,86 @@
+"""The two planning samplers as configured callables: the Decision Diffuser baseline and the consistency sampler.
+
+A planner holds one of them and calls ``sampler(denoiser, x_T_unit, return_to_go=..., guidance_scale=...,
+inpaint=..., generator=...)`` where ``x_T_unit`` is standard normal noise; the sampler scales it by its first noise
+level. Everything else about planning is shared (see :class:`~torchrl_cplan.modules.TrajectoryPlanner`).
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+
+from torchrl_cplan.modules.edm import karras_sigmas
+from torchrl_cplan.modules.samplers import consistency_sampler, consistency_times, heun_sampler
+
+
+class HeunPlanSampler:
+    """EDM's Heun sampler over ``num_steps`` Karras noise levels with classifier-free guidance (the DD baseline).
+
+    Args:
+        num_steps: N; ``N`` levels ``T = t_N > ... > t_1 = eps`` then Euler to 0: ``2N - 1`` guided evaluations
+            (each one batched forward over the conditional and unconditional inputs).
+        sigma_min, sigma_max, rho: the Karras grid (eq. 2).
+    """
+
+    kind = "dd"
+
+    def __init__(self, num_steps: int = 20, sigma_min: float = 0.002, sigma_max: float = 80.0, rho: float = 7.0):
+        if int(num_steps) != num_steps or num_steps < 1:
+            raise ValueError(f"num_steps must be a positive integer, found {num_steps}.")
+        self.num_steps = int(num_steps)
+        if num_steps == 1:
+            self.sigmas = [float(sigma_max)]
+        else:
+            self.sigmas = karras_sigmas(num_steps, sigma_min, sigma_max, rho).flip(0).tolist()
+
+    @property
+    def network_calls(self) -> int:
+        """Denoiser forward passes per plan."""
+        return 2 * self.num_steps - 1
+
+    def __call__(self, denoiser: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
+        return heun_sampler(denoiser, self.sigmas[0] * noise, self.sigmas, **kwargs)
+
+    def __repr__(self) -> str:
+        return f"HeunPlanSampler(num_steps={self.num_steps})"
+
+
+class ConsistencyPlanSampler:
+    """Multistep consistency sampling (Algorithm 2) over ``times`` (default :func:`consistency_times`).
+
+    Args:
+        num_steps: N, the number of network evaluations.
+        times: an explicit decreasing list of times starting at T (overrides ``num_steps``).
+        num_scales, sigma_min, sigma_max, rho: the Karras grid the default times are taken from.
+    """
+
+    kind = "cp"
+
+    def __init__(
+        self,
+        num_steps: int = 2,
+        times: Sequence[float] | None = None,
+        num_scales: int = 40,
+        sigma_min: float = 0.002,
+        sigma_max: float = 80.0,
+        rho: float = 7.0,
+    ):
+        if times is None:
+            times = consistency_times(num_steps, num_scales, sigma_min, sigma_max, rho)
+        self.times = [float(t) for t in times]
+        if not self.times:
+            raise ValueError("times must hold at least one time.")
+        self.num_steps = len(self.times)
+        self.sigma_min = float(sigma_min)
+
+    @property
+    def network_calls(self) -> int:
+        """Consistency-function forward passes per plan."""
+        return self.num_steps
+
+    def __call__(self, model: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
+        return consistency_sampler(model, self.times[0] * noise, self.times, sigma_min=self.sigma_min, **kwargs)
+
+    def __repr__(self) -> str:
+        return f"ConsistencyPlanSampler(times={[round(t, 4) for t in self.times]})"
