@@ -1,3 +1,5 @@
+import functools
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -72,7 +74,7 @@ class TestTrajectoryPlanner:
     @pytest.mark.parametrize("env_cls", [SerialEnv, ParallelEnv])
     def test_batched_envs_with_partial_resets(self, env_cls):
         # Different time limits per worker force resets at different steps.
-        makers = [lambda i=i: hopper(max_episode_steps=7 + 3 * i) for i in range(4)]
+        makers = [functools.partial(hopper, max_episode_steps=7 + 3 * i) for i in range(4)]
         base = env_cls(4, makers) if env_cls is SerialEnv else env_cls(4, makers, mp_start_method="fork")
         planner = make_planner(action_spec=base.action_spec, seed=0)
         env = TransformedEnv(base, planner.make_env_transforms())
