@@ -264,7 +264,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
                 self._generator.manual_seed(self._seed)
         return self._generator
 
-    def compile(self, **kwargs) -> "TrajectoryPlanner":
+    def compile_denoiser(self, **kwargs) -> "TrajectoryPlanner":
         """Runs the denoiser under ``torch.compile(**kwargs)`` (e.g. ``mode="reduce-overhead"`` for CUDA graphs)."""
         self._compiled = torch.compile(self.denoiser, **kwargs)
         return self
