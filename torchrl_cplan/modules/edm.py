@@ -56,7 +56,26 @@ def karras_sigmas(
     return sigmas.to(dtype)
 
 
-class EDMPrecond(nn.Module):
+class _Preconditioned(nn.Module):
+    """A raw network ``F`` and the noise range and data scale that its input and output scalings use."""
+
+    def __init__(self, model: nn.Module, sigma_data: float = 0.5, sigma_min: float = 0.002, sigma_max: float = 80.0):
+        super().__init__()
+        if sigma_data <= 0 or not 0 < sigma_min < sigma_max:
+            raise ValueError(
+                f"Need sigma_data > 0 and 0 < sigma_min < sigma_max, found {sigma_data}, {sigma_min}, {sigma_max}."
+            )
+        self.model = model
+        self.sigma_data = float(sigma_data)
+        self.sigma_min = float(sigma_min)
+        self.sigma_max = float(sigma_max)
+
+    @property
+    def obs_dim(self) -> int | None:
+        return getattr(self.model, "obs_dim", None)
+
+
+class EDMPrecond(_Preconditioned):
     """EDM's preconditioned denoiser ``D(x, sigma) = c_skip x + c_out F(c_in x, c_noise)`` (Karras et al., Table 1).
 
     ``c_skip = sd^2 / (s^2 + sd^2)``, ``c_out = s sd / sqrt(s^2 + sd^2)``, ``c_in = 1 / sqrt(s^2 + sd^2)``,
@@ -74,20 +93,6 @@ class EDMPrecond(nn.Module):
         torch.Size([4, 40, 3])
     """
 
-    def __init__(self, model: nn.Module, sigma_data: float = 0.5, sigma_min: float = 0.002, sigma_max: float = 80.0):
-        super().__init__()
-        if sigma_data <= 0 or not 0 < sigma_min < sigma_max:
-            raise ValueError(
-                f"Need sigma_data > 0 and 0 < sigma_min < sigma_max, found {sigma_data}, {sigma_min}, {sigma_max}."
-            )
-        self.model = model
-        self.sigma_data = float(sigma_data)
-        self.sigma_min = float(sigma_min)
-        self.sigma_max = float(sigma_max)
-
-    @property
-    def obs_dim(self) -> int | None:
-        return getattr(self.model, "obs_dim", None)
 
     def get_scalings(self, sigma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns ``(c_skip, c_out, c_in, c_noise)`` for noise levels ``sigma`` of any shape."""
@@ -122,7 +127,7 @@ class EDMPrecond(nn.Module):
         return append_dims(c_skip, x.ndim) * x + append_dims(c_out, x.ndim) * F_x
 
 
-class ConsistencyPrecond(nn.Module):
+class ConsistencyPrecond(_Preconditioned):
     """The consistency function of the paper's eq. 5: ``f(x, w, c, t) = c_skip(t) x + c_out(t) F(x, w, c, t)``.
 
     ``c_skip(t) = sd^2 / ((t - eps)^2 + sd^2)`` and ``c_out(t) = sd (t - eps) / sqrt(sd^2 + t^2)`` (Song et al. 2023,
@@ -143,16 +148,6 @@ class ConsistencyPrecond(nn.Module):
         True
     """
 
-    def __init__(self, model: nn.Module, sigma_data: float = 0.5, sigma_min: float = 0.002, sigma_max: float = 80.0):
-        super().__init__()
-        if sigma_data <= 0 or not 0 < sigma_min < sigma_max:
-            raise ValueError(
-                f"Need sigma_data > 0 and 0 < sigma_min < sigma_max, found {sigma_data}, {sigma_min}, {sigma_max}."
-            )
-        self.model = model
-        self.sigma_data = float(sigma_data)
-        self.sigma_min = float(sigma_min)
-        self.sigma_max = float(sigma_max)
 
     @classmethod
     def from_teacher(cls, teacher: EDMPrecond) -> "ConsistencyPrecond":
@@ -163,10 +158,6 @@ class ConsistencyPrecond(nn.Module):
         else:
             model = copy.deepcopy(model)
         return cls(model, sigma_data=teacher.sigma_data, sigma_min=teacher.sigma_min, sigma_max=teacher.sigma_max)
-
-    @property
-    def obs_dim(self) -> int | None:
-        return getattr(self.model, "obs_dim", None)
 
     def get_scalings(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns ``(c_skip, c_out, c_in, c_noise)`` at times ``t`` of any shape."""

@@ -1,8 +1,6 @@
 """GuidedConsistencyDistillationLoss: one-stage guided consistency distillation (the paper's Algorithm 1)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
@@ -12,6 +10,7 @@ from torchrl_cplan._utils import append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
 from torchrl_cplan.modules.samplers import guided_denoise
 from torchrl_cplan.objectives._windows import masked_mean, read_windows, write_known
+from torchrl_cplan.objectives.edm import EDMLoss
 
 
 class GuidedConsistencyDistillationLoss(LossModule):
@@ -49,19 +48,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
     teacher_network: EDMPrecond
     teacher_network_params: TensorDictParams
 
-    @dataclass
-    class _AcceptedKeys:
-        """Keys of the input tensordict.
-
-        Attributes:
-            observation: normalised state windows ``[*B, C+H, obs_dim]``. Defaults to ``"observation"``.
-            return_to_go: normalised return condition ``[*B, 1]``. Defaults to ``"return_to_go"``.
-            mask: per-step validity ``[*B, C+H]``; optional. Defaults to ``"mask"``.
-        """
-
-        observation: NestedKey = "observation"
-        return_to_go: NestedKey = "return_to_go"
-        mask: NestedKey = "mask"
+    _AcceptedKeys = EDMLoss._AcceptedKeys  # the same window keys as the teacher's loss
 
     default_keys = _AcceptedKeys
 
