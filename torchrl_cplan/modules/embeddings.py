@@ -60,7 +60,7 @@ class ReturnEmbedding(nn.Module):
 
     Examples:
         >>> emb = ReturnEmbedding(8)
-        >>> c = emb(torch.rand(3, 1), drop_mask=torch.tensor([False, True, False]))
+        >>> c = emb(torch.rand(3, 1), torch.tensor([False, True, False]), batch_shape=(3,))
         >>> bool((c[1] == 0).all())
         True
     """

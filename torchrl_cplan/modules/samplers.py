@@ -111,7 +111,7 @@ def heun_sampler(
         The sample ``x_0: [*B, L, D]``.
 
     Examples:
-        >>> D = lambda x, sigma, **kw: x * 0.25 / (torch.as_tensor(sigma) ** 2 + 0.25)
+        >>> D = lambda x, sigma, **kw: x * 0.25 / (sigma[:, None, None] ** 2 + 0.25)  # exact for N(0, 0.25 I)
         >>> heun_sampler(D, 80 * torch.randn(2, 8, 3), karras_sigmas(18).flip(0)).shape
         torch.Size([2, 8, 3])
     """
