@@ -1,0 +1,10 @@
+# Hopper-v5 medium-expert, generated locally with the D4RL recipe: `cplan data make hopper-medium-expert` (not the D4RL files).
+name: hopper-medium-expert
+dataset_id: cplan/hopper/medium-expert-v0
+task: hopper
+goal_key: null
+datasets_root: null
+cache_root: null
+gym_id: Hopper-v5
+gym_kwargs: {}
+max_episode_steps: 1000

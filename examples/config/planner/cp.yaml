@@ -1,0 +1,5 @@
+# The consistency planner (student, N consistency steps, the guidance scale w as its input).
+method: cp
+num_steps: 2
+guidance_scale: 1.0
+target_return: 1.0     # normalised return-to-go condition

@@ -1,0 +1,5 @@
+# The Decision Diffuser baseline (teacher, Heun with N noise levels, classifier-free guidance w).
+method: dd
+num_steps: 20
+guidance_scale: 1.0
+target_return: 1.0

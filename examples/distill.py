@@ -1,0 +1,148 @@
+"""Stage 2: distil the consistency student from a stage-1 checkpoint (guided consistency distillation, Algorithm 1).
+
+The student starts as a copy of the teacher's EMA network (plus a zero-initialised guidance-scale embedding); each
+step draws a window batch, ``n ~ U{1..N-1}`` and ``w ~ U[w_min, w_max]`` inside
+:class:`~torchrl_cplan.objectives.GuidedConsistencyDistillationLoss`, takes one Adam step on the student, updates
+the target network ``theta^-`` with ``SoftUpdate(eps=mu)`` and the sampling EMA of the student. An explicit loop
+for the reasons given in ``train_teacher.py`` (TorchRL's ``Trainer`` needs a collector).
+
+The checkpoint keeps the stage-1 sections (``model``, ``normalizer``, ``return_stats``, ``teacher``,
+``inverse_dynamics``, ``dataset``) and adds ``student`` (the EMA weights), so that one file builds both planners.
+
+Examples:
+    python examples/distill.py teacher_checkpoint=runs/teacher/X/checkpoint.pt
+    python examples/distill.py teacher_checkpoint=... preset=paper logger=wandb
+    torchrun --nproc_per_node 2 examples/distill.py teacher_checkpoint=... device=cpu
+"""
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from torch.nn.parallel import DistributedDataParallel
+from torchrl.objectives import SoftUpdate
+from tqdm.auto import tqdm
+
+import utils
+from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
+from torchrl_cplan.data import Normalizer
+from torchrl_cplan.modules import ConsistencyPrecond
+from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
+from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
+
+STAGE1_SECTIONS = ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics", "dataset", "config")
+
+
+def train(cfg: DictConfig) -> str:
+    """Runs stage 2 and returns the checkpoint path."""
+    ctx = utils.setup(cfg)
+    source = load_checkpoint(cfg.teacher_checkpoint, require=STAGE1_SECTIONS)
+    resume = utils.load_resume(cfg, "distill")
+    ds = source["dataset"]
+    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), cfg.dataset.datasets_root or ds.get("datasets_root"),
+                                   cfg.dataset.cache_root)
+    model = source["model"]
+    utils.check_fits(model, data, cfg.teacher_checkpoint)
+    teacher_cfg = source["config"]
+    goal_conditioned = cfg.loss.goal_conditioned
+    if goal_conditioned is None:
+        goal_conditioned = bool(teacher_cfg.get("loss", {}).get("goal_conditioned", False))
+
+    normalizer = Normalizer.from_state_dict(source["normalizer"])
+    stats = source["return_stats"]
+    generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
+    windows = utils.make_window_buffer(
+        data, history_length=model["history_length"], horizon=model["horizon"],
+        batch_size=utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx), gamma=stats["gamma"],
+        truncation=stats["truncation"], normalizer=normalizer, generator=generator, device=ctx.device,
+    )
+
+    teacher = build_teacher(model)
+    load_state(teacher, source["teacher"], "teacher", cfg.teacher_checkpoint)
+    teacher = teacher.to(ctx.device).requires_grad_(False).eval()
+    student = ConsistencyPrecond.from_teacher(teacher).requires_grad_(True).train()
+    loss_cfg = cfg.loss
+    loss_module = GuidedConsistencyDistillationLoss(
+        student, teacher, history_length=model["history_length"], num_scales=loss_cfg.num_scales,
+        guidance_scale_min=loss_cfg.guidance_scale_min, guidance_scale_max=loss_cfg.guidance_scale_max,
+        solver=loss_cfg.solver, distance=loss_cfg.distance, goal_conditioned=goal_conditioned,
+    )
+    target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
+    optimizer, scheduler = utils.make_optimizer(cfg.optim, loss_module.parameters())
+    ema = ExponentialMovingAverage(student, cfg.optim.ema_decay)
+    step, logger_state = 0, None
+    if resume is not None:
+        if resume["model"] != model:
+            raise ValueError(f"checkpoint.resume: {cfg.checkpoint.path!r} was distilled from another network.")
+        tr = resume["training"]
+        loss_module.load_state_dict(tr["loss"])
+        ema.load_state_dict(tr["ema"])
+        optimizer.load_state_dict(tr["optimizer"])
+        scheduler.load_state_dict(tr["scheduler"])
+        step, logger_state = tr["step"], tr.get("logger")
+    if cfg.train.compile:
+        student.model.compile()
+        teacher.model.compile()
+    loss_fn = DistributedDataParallel(loss_module, forward_sync_buffers=False) if ctx.enabled else loss_module
+    logger = utils.make_logger(cfg, ctx, logger_state)
+    generators = {"replay_buffer": generator}
+
+    def payload() -> dict:
+        return {
+            **{key: source[key] for key in ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics")},
+            "student": ema.module.state_dict(),
+            "dataset": {**source["dataset"], "teacher_checkpoint": str(cfg.teacher_checkpoint)},
+            "config": utils.resolved_config(cfg),
+            "training": utils.training_state(
+                step, generators, stage="distill", world_size=ctx.world_size, teacher_config=teacher_cfg,
+                goal_conditioned=goal_conditioned, loss=loss_module.state_dict(), ema=ema.state_dict(),
+                optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                logger=None if logger is None else logger.state_dict(),
+            ),
+        }
+
+    if resume is not None:
+        restore_rng_state(resume["training"]["rng"], generators)
+    params = [p for p in loss_module.parameters() if p.requires_grad]
+    throughput = utils.Throughput(step)
+    bar = tqdm(total=cfg.train.steps, initial=step, desc="distill", unit="step",
+               disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
+    with utils.StopOnSignal() as stop:
+        while step < cfg.train.steps and not stop.requested:
+            batch = windows.sample()
+            with utils.autocast(ctx.device, cfg.train.amp):
+                out = loss_fn(batch)
+            loss = out["loss_consistency"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = utils.grad_norm_clip(params, cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            target_updater.step()
+            ema.update(student)
+            step += 1
+            bar.update(1)
+            if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
+                bar.set_postfix(loss=f"{loss.item():.5f}")
+                utils.log_metrics(logger, {
+                    **{f"train/{k}": v for k, v in out.detach().items()}, "train/grad_norm": grad_norm.item(),
+                    "train/lr": scheduler.get_last_lr()[0], "time/steps_per_second": throughput(step),
+                }, step)
+            if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
+                utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
+    bar.close()
+    utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
+    utils.check_replicas(student, ctx, f"{cfg.run_dir}/replicas.json")
+    ctx.close()
+    if stop.requested:
+        raise KeyboardInterrupt(f"interrupted at step {step}; checkpoint written to {cfg.checkpoint.path}")
+    return str(cfg.checkpoint.path)
+
+
+@hydra.main(config_path="config", config_name="distill", version_base=None)
+def main(cfg: DictConfig) -> None:
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""Stage 1: train the EDM teacher and the inverse dynamics model on an offline dataset (the paper's eq. 4).
+
+The loop is an explicit gradient-step loop, as in TorchRL's offline sota-implementations (IQL, Decision
+Transformer): TorchRL's ``Trainer`` is organised around a data collector and its batches, while offline training
+samples two replay buffers (windows for the denoiser, transitions for the inverse dynamics) at every step, keeps an
+EMA of the weights and must resume exactly; a dozen explicit lines say all of that more plainly than hooks.
+
+Every step: one window batch and one transition batch from the same seeded generator, ``loss_edm +
+inverse_dynamics_weight * loss_inverse_dynamics`` (one Adam optimiser over both networks), gradient clipping, a
+warm-up schedule, then an EMA update of both networks. The checkpoint (``torchrl_cplan/checkpoint.py`` layout)
+stores the EMA weights in ``teacher`` / ``inverse_dynamics`` (what the planners sample with) and everything needed
+to resume bit for bit in ``training``.
+
+Examples:
+    python examples/train_teacher.py                                  # cpu preset, PointMaze U-Maze
+    python examples/train_teacher.py preset=paper env=hopper-medium-expert logger=wandb
+    torchrun --nproc_per_node 2 examples/train_teacher.py device=cpu  # DistributedDataParallel (gloo)
+    python examples/train_teacher.py run_dir=runs/teacher/X checkpoint.resume=true
+"""
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from torch.nn.parallel import DistributedDataParallel
+from tqdm.auto import tqdm
+
+import utils
+from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
+from torchrl_cplan.data import Normalizer
+from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss
+from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
+
+
+def train(cfg: DictConfig) -> str:
+    """Runs stage 1 and returns the checkpoint path."""
+    ctx = utils.setup(cfg)
+    data = utils.make_offline_data(cfg.env.dataset_id, cfg.env.goal_key, cfg.env.datasets_root, cfg.env.cache_root)
+    resume = utils.load_resume(cfg, "teacher")
+    model = utils.make_model_config(cfg, data)
+    if resume is not None:
+        utils.check_fits(resume["model"], data, cfg.checkpoint.path)
+        if resume["model"] != model:
+            raise ValueError(f"checkpoint.resume: the network/window config differs from the one in "
+                             f"{cfg.checkpoint.path!r} ({resume['model']} vs {model}).")
+        normalizer = Normalizer.from_state_dict(resume["normalizer"])
+    else:
+        normalizer = data.fit_normalizer(cfg.replay_buffer.normalizer)
+
+    rb_cfg = cfg.replay_buffer
+    batch_size = utils.per_rank_batch(rb_cfg.batch_size, ctx)
+    generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
+    windows = utils.make_window_buffer(
+        data, history_length=rb_cfg.history_length, horizon=rb_cfg.horizon, batch_size=batch_size,
+        gamma=rb_cfg.gamma, truncation=rb_cfg.truncation, normalizer=normalizer, generator=generator,
+        device=ctx.device,
+    )
+    transitions = data.transitions(batch_size=batch_size, normalizer=normalizer, device=ctx.device,
+                                   generator=generator)
+
+    teacher = build_teacher(model).to(ctx.device)
+    inverse_dynamics = build_inverse_dynamics(model).to(ctx.device)
+    objective = utils.TeacherObjective(
+        EDMLoss(teacher, history_length=rb_cfg.history_length, p_uncond=cfg.loss.p_uncond, P_mean=cfg.loss.P_mean,
+                P_std=cfg.loss.P_std, goal_conditioned=cfg.loss.goal_conditioned),
+        InverseDynamicsLoss(inverse_dynamics),
+        cfg.loss.inverse_dynamics_weight,
+    )
+    optimizer, scheduler = utils.make_optimizer(cfg.optim, objective.parameters())
+    emas = {"teacher": ExponentialMovingAverage(teacher, cfg.optim.ema_decay),
+            "inverse_dynamics": ExponentialMovingAverage(inverse_dynamics, cfg.optim.ema_decay)}
+    step, logger_state = 0, None
+    if resume is not None:
+        tr = resume["training"]
+        load_state(teacher, tr["teacher"], "raw teacher", cfg.checkpoint.path)
+        load_state(inverse_dynamics, tr["inverse_dynamics"], "raw inverse dynamics", cfg.checkpoint.path)
+        for name, ema in emas.items():
+            ema.load_state_dict(tr["ema"][name])
+        optimizer.load_state_dict(tr["optimizer"])
+        scheduler.load_state_dict(tr["scheduler"])
+        step, logger_state = tr["step"], tr.get("logger")
+    if cfg.train.compile:
+        teacher.model.compile()
+        inverse_dynamics.compile()
+    model_fn = DistributedDataParallel(objective, forward_sync_buffers=False) if ctx.enabled else objective
+    logger = utils.make_logger(cfg, ctx, logger_state)
+    generators = {"replay_buffer": generator}
+
+    def payload() -> dict:
+        return {
+            "model": model,
+            "normalizer": normalizer.state_dict(),
+            "return_stats": windows.return_stats,
+            "teacher": emas["teacher"].module.state_dict(),
+            "inverse_dynamics": emas["inverse_dynamics"].module.state_dict(),
+            "dataset": utils.dataset_section(cfg.env, data),
+            "config": utils.resolved_config(cfg),
+            "training": utils.training_state(
+                step, generators, stage="teacher", world_size=ctx.world_size,
+                teacher=teacher.state_dict(), inverse_dynamics=inverse_dynamics.state_dict(),
+                ema={name: ema.state_dict() for name, ema in emas.items()},
+                optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                logger=None if logger is None else logger.state_dict(),
+            ),
+        }
+
+    if resume is not None:  # last: everything above may draw random numbers
+        restore_rng_state(resume["training"]["rng"], generators)
+    params = list(objective.parameters())
+    throughput = utils.Throughput(step)
+    bar = tqdm(total=cfg.train.steps, initial=step, desc="teacher", unit="step",
+               disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
+    with utils.StopOnSignal() as stop:
+        while step < cfg.train.steps and not stop.requested:
+            batch, trans = windows.sample(), transitions.sample()
+            with utils.autocast(ctx.device, cfg.train.amp):
+                loss, metrics = model_fn(batch, trans)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = utils.grad_norm_clip(params, cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            for name, net in (("teacher", teacher), ("inverse_dynamics", inverse_dynamics)):
+                emas[name].update(net)
+            step += 1
+            bar.update(1)
+            if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
+                bar.set_postfix(loss=f"{loss.item():.4f}", edm=f"{metrics['loss_edm'].item():.4f}")
+                utils.log_metrics(logger, {
+                    **{f"train/{k}": v for k, v in metrics.items()}, "train/loss": loss.item(),
+                    "train/grad_norm": grad_norm.item(), "train/lr": scheduler.get_last_lr()[0],
+                    "time/steps_per_second": throughput(step),
+                }, step)
+            if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
+                utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
+    bar.close()
+    utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
+    utils.check_replicas(objective, ctx, f"{cfg.run_dir}/replicas.json")
+    ctx.close()
+    if stop.requested:
+        raise KeyboardInterrupt(f"interrupted at step {step}; checkpoint written to {cfg.checkpoint.path}")
+    return str(cfg.checkpoint.path)
+
+
+@hydra.main(config_path="config", config_name="train_teacher", version_base=None)
+def main(cfg: DictConfig) -> None:
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()
