@@ -290,3 +290,49 @@ def check_replicas(module: nn.Module, ctx: DistributedContext, path: str | os.Pa
     if any(r != rows[0] for r in rows):
         raise RuntimeError(f"The {ctx.world_size} replicas' weights differ: {rows}.")
     return rows
+
+
+# ------------------------------------------------------------------------------------------------- environments
+def _base_env(gym_id: str, gym_kwargs: Mapping, max_episode_steps: int | None, device):
+    import gymnasium as gym
+    from torchrl.envs import GymEnv
+
+    if gym_id.startswith("PointMaze"):
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    kwargs = dict(gym_kwargs)
+    if max_episode_steps:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
+    return GymEnv(gym_id, device=device, **kwargs)
+
+
+def make_eval_env(dataset: Mapping, planner, *, num_envs: int = 1, parallel: bool = False,
+                  max_episode_steps: int | None = None, device="cpu"):
+    """The evaluation environment of a checkpoint's ``dataset`` section, batched, with the planner's transforms.
+
+    ``SerialEnv`` (or ``ParallelEnv``) of ``num_envs`` Gym environments, float32 observations, the goal appended
+    to the state when the data was goal-augmented (``goal_key``), then ``planner.make_env_transforms()``. Raises a
+    ``ValueError`` when the environment's state size differs from the checkpoint's.
+    """
+    from functools import partial
+
+    from torchrl.envs import CatTensors, Compose, DoubleToFloat, ParallelEnv, SerialEnv, TransformedEnv
+
+    env_info = dataset.get("env") or {}
+    if not env_info.get("gym_id"):
+        raise ValueError("The checkpoint's dataset section names no environment (dataset.env.gym_id).")
+    make = partial(_base_env, env_info["gym_id"], env_info.get("gym_kwargs") or {}, max_episode_steps, "cpu")
+    base = (ParallelEnv if parallel else SerialEnv)(num_envs, make) if num_envs > 1 else make()
+    transforms = [DoubleToFloat()]
+    goal_key = dataset.get("goal_key")
+    if goal_key:
+        transforms.append(CatTensors(["observation", goal_key], "observation", del_keys=False, sort=False))
+    env = TransformedEnv(base, Compose(*transforms))
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    if obs_dim != planner.obs_dim:
+        env.close()
+        raise ValueError(f"Environment {env_info['gym_id']!r} gives {obs_dim}-d states (goal_key={goal_key!r}), "
+                         f"the checkpoint's networks take {planner.obs_dim}-d states.")
+    env.append_transform(planner.make_env_transforms())
+    return env.to(device) if str(device) != "cpu" else env

@@ -1,0 +1,273 @@
+"""Evaluate the consistency planner (student, N steps) and the Decision Diffuser baseline (teacher, Heun, N steps).
+
+One checkpoint builds each planner (:meth:`torchrl_cplan.TrajectoryPlanner.from_checkpoint`); ``eval.num_envs``
+environments are stepped together (``SerialEnv`` or ``ParallelEnv``), one batched planner call per step, for
+``eval.episodes`` episodes per seed in ``eval.seeds``. A result reports the normalised score (mean and standard
+deviation over all episodes and seeds), the raw returns, the success rate (mazes: the goal reached at least once),
+the median milliseconds per planner call (each environment's action latency: one call plans for all of them) and
+the environment steps per second. Results go to ``output`` (JSON) next to a plot of score and ms per action against
+N for both planners (the paper's Figure 2) and, for mazes, the plans of the first episode drawn over the maze.
+
+Examples:
+    python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt
+    python examples/evaluate.py checkpoint=... planner=dd planner.num_steps=10 eval.episodes=50 eval.seeds=[0,1,2]
+    python examples/evaluate.py checkpoint=... eval.compare=true
+"""
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tqdm.auto import tqdm
+
+import utils
+from torchrl_cplan import TrajectoryPlanner
+from torchrl_cplan.checkpoint import load_checkpoint
+from torchrl_cplan.data import normalized_score
+
+
+class TimedPolicy:
+    """Calls the planner under ``no_grad`` and records the wall time of every call (seconds)."""
+
+    def __init__(self, planner):
+        self.planner, self.times = planner, []
+
+    def __call__(self, tensordict):
+        start = time.perf_counter()
+        with torch.no_grad():
+            out = self.planner(tensordict)
+        self.times.append(time.perf_counter() - start)
+        return out
+
+
+def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
+    """Return and success (any positive reward) of the first episode of each environment of ``[E, T]`` rollouts."""
+    reward = rollout["next", "reward"].squeeze(-1)
+    done = rollout["next", "done"].squeeze(-1).long()
+    in_first = (done.cumsum(-1) - done) == 0  # steps up to and including the first done
+    first = reward * in_first
+    return first.sum(-1).double().numpy(), (first > 0).any(-1).numpy()
+
+
+def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: int, device) -> dict:
+    """One (method, N) point over all seeds and episodes."""
+    ev = cfg.eval
+    planner = TrajectoryPlanner.from_checkpoint(
+        cfg.checkpoint, method=method, num_steps=int(num_steps), device=device,
+        guidance_scale=float(cfg.planner.guidance_scale), target_return=float(cfg.planner.target_return),
+        return_plan=bool(ev.draw_plans),
+    )
+    num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
+    env = utils.make_eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
+                              max_episode_steps=ev.max_episode_steps, device=device)
+    max_steps = int(ev.max_episode_steps or _registered_max_steps(checkpoint["dataset"]))
+    policy = TimedPolicy(planner)
+    returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
+    rounds = math.ceil(int(ev.episodes) / num_envs)
+    bar = tqdm(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
+               disable=not cfg.logger.progress, dynamic_ncols=True, leave=False)
+    for seed in ev.seeds:
+        env.set_seed(int(seed))
+        planner.set_seed(int(seed))
+        for r in range(rounds):
+            start = time.perf_counter()
+            rollout = env.rollout(max_steps, policy, break_when_any_done=False,
+                                  callback=lambda *_: bar.update(1))
+            env_time += time.perf_counter() - start
+            env_steps += rollout.numel()
+            ret, succ = first_episode_returns(rollout.cpu())
+            returns.extend(ret.tolist())
+            successes.extend(succ.tolist())
+            if plans is None and ev.draw_plans and "plan" in rollout.keys():
+                plans = {"plan": rollout["plan"][0].cpu().numpy(),
+                         "observation": rollout["observation"][0].cpu().numpy()}
+    bar.close()
+    env.close()
+    returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
+        else np.asarray(returns)
+    scores = np.asarray(normalized_score(checkpoint["dataset"]["task"], returns))
+    return {
+        "method": method,
+        "num_steps": int(num_steps),
+        "guidance_scale": float(cfg.planner.guidance_scale),
+        "target_return": float(cfg.planner.target_return),
+        "network_calls_per_action": planner.network_calls,
+        "episodes": int(len(returns)),
+        "seeds": [int(s) for s in ev.seeds],
+        "normalized_score_mean": float(scores.mean()),
+        "normalized_score_std": float(scores.std()),
+        "return_mean": float(returns.mean()),
+        "returns": returns.tolist(),
+        "success_rate": float(np.mean(successes)),
+        "ms_per_action_median": 1000.0 * statistics.median(policy.times),
+        "num_envs": num_envs,
+        "env_steps_per_second": env_steps / max(env_time, 1e-9),
+        "_plans": plans,
+    }
+
+
+def _registered_max_steps(dataset: dict) -> int:
+    import gymnasium as gym
+
+    gym_id = dataset["env"]["gym_id"]
+    if gym_id.startswith("PointMaze"):
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return int(gym.spec(gym_id).max_episode_steps)
+
+
+def points(cfg: DictConfig, checkpoint: dict) -> list[tuple[str, int]]:
+    """The (method, N) points to evaluate: one (``planner``) or both planners' lists (``eval.compare``)."""
+    if not cfg.eval.compare:
+        return [(cfg.planner.method, int(cfg.planner.num_steps))]
+    out = []
+    if "student" in checkpoint:
+        out += [("cp", int(n)) for n in cfg.eval.cp_steps]
+    out += [("dd", int(n)) for n in cfg.eval.dd_steps]
+    return out
+
+
+def plot(results: list[dict], path: Path, task: str) -> None:
+    """Score and ms per action against N for each planner (the paper's Figure 2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 3.8))
+    names = {"cp": "consistency planner (student)", "dd": "Decision Diffuser (teacher, Heun)"}
+    for method, marker in (("cp", "o"), ("dd", "s")):
+        rows = sorted((r for r in results if r["method"] == method), key=lambda r: r["num_steps"])
+        if not rows:
+            continue
+        n = [r["num_steps"] for r in rows]
+        ax_score.errorbar(n, [r["normalized_score_mean"] for r in rows], yerr=[r["normalized_score_std"] for r in rows],
+                          marker=marker, capsize=3, label=names[method])
+        ax_time.plot(n, [r["ms_per_action_median"] for r in rows], marker=marker, label=names[method])
+    for ax, label in ((ax_score, "normalised score"), (ax_time, "ms per action (median)")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("N (sampling steps)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    ax_time.set_yscale("log")
+    ax_score.legend(fontsize=8)
+    fig.suptitle(f"{task}: score and latency against N")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def draw_maze_plans(result: dict, dataset: dict, path: Path, every: int = 20) -> None:
+    """The first episode's path and every ``every``-th plan (xy) drawn over the maze walls."""
+    import gymnasium as gym
+    import gymnasium_robotics
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make(dataset["env"]["gym_id"])
+    maze = env.unwrapped.maze
+    plans = result["_plans"]
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    grid = np.array(maze.maze_map)
+    s = maze.maze_size_scaling
+    for i, j in zip(*np.nonzero(grid == 1)):
+        x, y = maze.cell_rowcol_to_xy(np.array([i, j]))
+        ax.add_patch(plt.Rectangle((x - s / 2, y - s / 2), s, s, color="0.3"))
+    obs, plan = plans["observation"], plans["plan"]
+    ax.plot(obs[:, 0], obs[:, 1], color="k", lw=1.5, label="executed")
+    cmap = plt.get_cmap("viridis")
+    for k in range(0, len(plan), every):
+        ax.plot(plan[k, :, 0], plan[k, :, 1], color=cmap(k / len(plan)), lw=1, alpha=0.9)
+    if obs.shape[-1] >= 6:
+        ax.scatter(obs[0, 4], obs[0, 5], marker="*", s=200, color="red", label="goal", zorder=5)
+    ax.scatter(obs[0, 0], obs[0, 1], marker="o", s=40, color="blue", label="start", zorder=5)
+    ax.set_aspect("equal")
+    ax.autoscale()
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(f"{result['method']} N={result['num_steps']}: plans every {every} steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    env.close()
+
+
+def run(cfg: DictConfig) -> dict:
+    """Evaluates every point and writes the JSON, the plot and (mazes) the plans; returns the JSON content."""
+    ctx = utils.setup(cfg)
+    checkpoint = load_checkpoint(cfg.checkpoint, require=("model", "normalizer", "inverse_dynamics", "dataset"))
+    todo = points(cfg, checkpoint)
+    for method, _ in todo:
+        needed = "student" if method == "cp" else "teacher"
+        if needed not in checkpoint:
+            raise ValueError(f"planner.method={method!r} needs the {needed!r} weights, which {cfg.checkpoint!r} lacks"
+                             f" (run examples/distill.py first for the consistency planner).")
+    logger = utils.make_logger(cfg, ctx)
+    results = []
+    for method, n in todo:
+        result = evaluate_planner(cfg, checkpoint, method, n, ctx.device)
+        results.append(result)
+        prefix = "eval" if not cfg.eval.compare else f"eval/{method}"
+        utils.log_metrics(logger, {
+            f"{prefix}/normalized_score": result["normalized_score_mean"], f"{prefix}/return": result["return_mean"],
+            f"{prefix}/success_rate": result["success_rate"],
+            ("time" if not cfg.eval.compare else f"time/{method}") + "/ms_per_action": result["ms_per_action_median"],
+            f"{prefix}/env_steps_per_second": result["env_steps_per_second"],
+        }, step=n)
+    out = Path(cfg.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    task = checkpoint["dataset"].get("task") or checkpoint["dataset"]["id"]
+    files = {}
+    if cfg.eval.plot:
+        files["plot"] = str(out.with_name(out.stem + "_vs_N.png"))
+        plot(results, Path(files["plot"]), task)
+        if str(task).startswith("pointmaze") and cfg.eval.draw_plans:
+            for r in results:
+                if r["_plans"] is not None and (r["method"], r["num_steps"]) in (todo[0], ("dd", max(cfg.eval.dd_steps))):
+                    name = f"plans_{r['method']}_N{r['num_steps']}"
+                    files[name] = str(out.with_name(f"{out.stem}_{name}.png"))
+                    draw_maze_plans(r, checkpoint["dataset"], Path(files[name]))
+    summary = {
+        "checkpoint": str(cfg.checkpoint),
+        "task": task,
+        "dataset": checkpoint["dataset"]["id"],
+        "note": "Scores on locally generated D4RL-style data; not published D4RL numbers.",
+        "device": str(ctx.device),
+        "files": files,
+        "results": [{k: v for k, v in r.items() if not k.startswith("_")} for r in results],
+    }
+    out.write_text(json.dumps(summary, indent=2))
+    ctx.close()
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    """The results as a plain-text table (planner, N, ms per action, normalised score, success)."""
+    names = {"cp": "consistency (CP)", "dd": "Decision Diffuser (DD)"}
+    lines = [f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {'score':>14s} {'success':>8s}"]
+    for r in summary["results"]:
+        lines.append(f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
+                     f"{r['normalized_score_mean']:7.1f} ± {r['normalized_score_std']:4.1f} "
+                     f"{100 * r['success_rate']:7.0f}%")
+    return "\n".join(lines)
+
+
+@hydra.main(config_path="config", config_name="evaluate", version_base=None)
+def main(cfg: DictConfig) -> None:
+    summary = run(cfg)
+    print(format_table(summary))
+    print(f"results: {cfg.output}")
+
+
+if __name__ == "__main__":
+    main()
