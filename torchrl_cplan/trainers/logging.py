@@ -108,7 +108,7 @@ def make_logger(
                                                    init_timeout))
         os.environ.setdefault("WANDB_SILENT", "true")
         kwargs["wandb_kwargs"] = {
-            "project": project, "offline": resolved == "offline", "mode": resolved, "save_dir": log_dir,
+            "project": project, "offline": resolved == "offline", "mode": resolved,
             "config": dict(config or {}),
         }
     elif backend == "tensorboard":

@@ -1,0 +1,258 @@
+"""The example scripts: subprocess smoke tests with tiny overrides, exact resume, 2-process DDP, Ctrl-C, sweeps,
+bad input. Everything runs on a 3000-step PointMaze U-Maze dataset generated once per session."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+sys.path.insert(0, str(EXAMPLES))
+
+TINY_NET = ["network.dim=8", "network.dim_mults=[1,2]", "network.inverse_dynamics_hidden=[16]",
+            "replay_buffer.batch_size=8", "replay_buffer.horizon=8", "replay_buffer.history_length=2"]
+COMMON = ["device=cpu", "num_threads=1", "logger.progress=false", "logger.log_every=2"]
+
+
+@pytest.fixture(scope="session")
+def datasets(tmp_path_factory):
+    from torchrl_cplan.data import make_dataset
+
+    root = tmp_path_factory.mktemp("datasets")
+    make_dataset("pointmaze-umaze", steps=3000, seed=0, root=str(root))
+    return {"root": str(root), "cache": str(tmp_path_factory.mktemp("cache"))}
+
+
+def data_overrides(datasets):
+    return [f"env.datasets_root={datasets['root']}", f"env.cache_root={datasets['cache']}"]
+
+
+def run_example(script, overrides, timeout=120, check=True, **kwargs):
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(EXAMPLES / script), *overrides], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout, **kwargs)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def compose(name, overrides):
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(EXAMPLES / "config"), version_base=None):
+        return hydra_compose(config_name=name, overrides=overrides)
+
+
+@pytest.fixture(scope="session")
+def teacher_checkpoint(datasets, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("teacher")
+    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={run_dir}",
+                                     "train.steps=6", "train.checkpoint_every=3"])
+    return run_dir / "checkpoint.pt"
+
+
+@pytest.fixture(scope="session")
+def student_checkpoint(teacher_checkpoint, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("distill")
+    run_example("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, f"run_dir={run_dir}",
+                               "train.steps=4", "replay_buffer.batch_size=8", "loss.num_scales=8"])
+    return run_dir / "checkpoint.pt"
+
+
+class TestTrainTeacher:
+    def test_smoke_checkpoint_layout_and_logs(self, teacher_checkpoint):
+        from torchrl_cplan.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(teacher_checkpoint, require=("model", "normalizer", "return_stats", "teacher",
+                                                            "inverse_dynamics", "dataset", "config", "training"))
+        tr = ckpt["training"]
+        assert tr["step"] == 6 and tr["stage"] == "teacher"
+        assert {"teacher", "inverse_dynamics", "ema", "optimizer", "scheduler", "rng"} <= set(tr)
+        assert set(tr["rng"]) >= {"torch", "numpy", "python", "generators"}
+        assert ckpt["model"]["obs_dim"] == 6  # PointMaze state (4) + goal (2)
+        assert ckpt["config"]["train"]["steps"] == 6  # the resolved config
+        # the sampling weights are the EMA, not the raw weights
+        assert not all(torch.equal(ckpt["teacher"][k], tr["teacher"][k]) for k in tr["teacher"])
+        logs = teacher_checkpoint.parent / "logs" / "teacher" / "scalars"
+        assert (logs / "train" / "loss_edm.csv").read_text().count("\n") == 3
+        assert (logs / "time" / "steps_per_second.csv").is_file()
+
+
+class TestDistill:
+    def test_smoke_keeps_stage1_sections(self, student_checkpoint, teacher_checkpoint):
+        from torchrl_cplan.checkpoint import build_student, load_checkpoint, load_state
+
+        ckpt = load_checkpoint(student_checkpoint, require=("student", "teacher", "inverse_dynamics", "normalizer"))
+        source = load_checkpoint(teacher_checkpoint)
+        assert ckpt["training"]["stage"] == "distill" and ckpt["training"]["step"] == 4
+        assert all(torch.equal(ckpt["teacher"][k], v) for k, v in source["teacher"].items())
+        load_state(build_student(ckpt["model"]), ckpt["student"], "student")
+
+    def test_missing_teacher_checkpoint_fails_before_training(self, tmp_path):
+        import distill
+
+        cfg = compose("distill", [f"teacher_checkpoint={tmp_path}/nope.pt", f"run_dir={tmp_path}", *COMMON])
+        with pytest.raises(FileNotFoundError, match="No checkpoint"):
+            distill.train(cfg)
+        assert not (tmp_path / "checkpoint.pt").exists()
+
+    def test_checkpoint_that_does_not_fit_the_data(self, teacher_checkpoint, tmp_path):
+        import distill
+        from torchrl_cplan.checkpoint import load_checkpoint, save_checkpoint
+
+        ckpt = load_checkpoint(teacher_checkpoint)
+        ckpt.pop("format")
+        ckpt["model"] = {**ckpt["model"], "obs_dim": 4}
+        save_checkpoint(tmp_path / "bad.pt", ckpt)
+        cfg = compose("distill", [f"teacher_checkpoint={tmp_path}/bad.pt", f"run_dir={tmp_path}/run", *COMMON])
+        with pytest.raises(ValueError, match="obs_dim=4"):
+            distill.train(cfg)
+
+
+class TestEvaluate:
+    def test_smoke_both_planners_json_and_plots(self, student_checkpoint, tmp_path):
+        proc = run_example("evaluate.py", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *COMMON,
+                                           "eval.compare=true", "eval.cp_steps=[1,2]", "eval.dd_steps=[2]",
+                                           "eval.episodes=2", "eval.num_envs=2", "eval.max_episode_steps=6"])
+        summary = json.loads((tmp_path / "results.json").read_text())
+        rows = {(r["method"], r["num_steps"]): r for r in summary["results"]}
+        assert set(rows) == {("cp", 1), ("cp", 2), ("dd", 2)}
+        for r in rows.values():
+            assert r["episodes"] == 2 and len(r["returns"]) == 2 and r["ms_per_action_median"] > 0
+            assert r["env_steps_per_second"] > 0
+        assert rows[("dd", 2)]["network_calls_per_action"] == 3
+        for path in summary["files"].values():
+            assert Path(path).stat().st_size > 1000
+        assert "consistency (CP)" in proc.stdout and "Decision Diffuser (DD)" in proc.stdout
+
+    def test_consistency_planner_needs_a_student(self, teacher_checkpoint, tmp_path):
+        import evaluate
+
+        cfg = compose("evaluate", [f"checkpoint={teacher_checkpoint}", f"run_dir={tmp_path}", *COMMON])
+        with pytest.raises(ValueError, match="student"):
+            evaluate.run(cfg)
+
+
+class TestResume:
+    def test_20_steps_equal_10_resume_10(self, datasets, tmp_path):
+        import train_teacher
+
+        base = [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", "optim.warmup_steps=5",
+                "train.checkpoint_every=1000"]
+        train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/a", "train.steps=20"]))
+        train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/b", "train.steps=10"]))
+        train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/b", "train.steps=20",
+                                                      "checkpoint.resume=true"]))
+        a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+        b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+        assert a["training"]["step"] == b["training"]["step"] == 20
+        for section in ("teacher", "inverse_dynamics"):
+            for key, value in a[section].items():
+                assert torch.equal(value, b[section][key]), f"EMA {section}.{key} differs"
+            for key, value in a["training"][section].items():
+                assert torch.equal(value, b["training"][section][key]), f"raw {section}.{key} differs"
+        assert torch.equal(a["training"]["rng"]["torch"], b["training"]["rng"]["torch"])
+
+    def test_distill_resume_is_exact(self, teacher_checkpoint, tmp_path):
+        import distill
+
+        base = [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, "logger=none", "replay_buffer.batch_size=8",
+                "loss.num_scales=8", "train.checkpoint_every=1000"]
+        distill.train(compose("distill", [*base, f"run_dir={tmp_path}/a", "train.steps=6"]))
+        distill.train(compose("distill", [*base, f"run_dir={tmp_path}/b", "train.steps=3"]))
+        distill.train(compose("distill", [*base, f"run_dir={tmp_path}/b", "train.steps=6", "checkpoint.resume=true"]))
+        a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+        b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+        for key, value in a["training"]["loss"].items():  # raw student, target network
+            assert torch.equal(value, b["training"]["loss"][key]), key
+        assert all(torch.equal(v, b["student"][k]) for k, v in a["student"].items())
+
+    def test_resume_without_checkpoint_fails(self, datasets, tmp_path):
+        import train_teacher
+
+        cfg = compose("train_teacher", [*data_overrides(datasets), *COMMON, f"run_dir={tmp_path}",
+                                        "checkpoint.resume=true"])
+        with pytest.raises(FileNotFoundError, match="No checkpoint"):
+            train_teacher.train(cfg)
+
+
+class TestBadInput:
+    def test_unknown_config_key(self, tmp_path):
+        proc = run_example("train_teacher.py", [f"run_dir={tmp_path}", "optim.lrr=1e-3"], check=False)
+        assert proc.returncode != 0 and "optim.lrr" in proc.stderr
+
+    def test_missing_dataset(self, tmp_path):
+        import train_teacher
+
+        cfg = compose("train_teacher", [f"env.datasets_root={tmp_path}/empty", f"env.cache_root={tmp_path}/c",
+                                        *COMMON, f"run_dir={tmp_path}/run"])
+        with pytest.raises(FileNotFoundError, match="cplan data make|not found|No "):
+            train_teacher.train(cfg)
+        assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_ddp_two_processes_keep_identical_weights(datasets, tmp_path):
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29631",
+           str(EXAMPLES / "train_teacher.py"), *data_overrides(datasets), *TINY_NET, *COMMON, "logger=none",
+           f"run_dir={tmp_path}", "train.steps=3"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    replicas = json.loads((tmp_path / "replicas.json").read_text())
+    assert replicas["world_size"] == 2
+    assert replicas["fingerprints"][0] == replicas["fingerprints"][1]
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["training"]["world_size"] == 2
+
+
+def test_ctrl_c_leaves_a_whole_checkpoint(datasets, tmp_path):
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, str(EXAMPLES / "train_teacher.py"), *data_overrides(datasets), *TINY_NET, *COMMON,
+           "logger=none", f"run_dir={tmp_path}", "train.steps=100000", "train.checkpoint_every=5"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        while not (tmp_path / "checkpoint.pt").exists() and time.time() < deadline:
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    from torchrl_cplan.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt", require=("teacher", "training"))
+    assert 5 <= ckpt["training"]["step"] < 100000
+    assert not list(tmp_path.glob(".checkpoint.pt.*.tmp"))
+
+
+SWEEP_CONFIGS = {"evaluate.py": "evaluate", "distill.py": "distill", "train_teacher.py": "train_teacher"}
+
+
+@pytest.mark.parametrize("sweep", sorted((EXAMPLES / "sweeps").glob("*.yaml")), ids=lambda p: p.stem)
+def test_sweep_parameters_are_valid_overrides(sweep):
+    spec = yaml.safe_load(sweep.read_text())
+    program = Path(spec["program"])
+    assert (ROOT / program).is_file()
+    assert "${args_no_hyphens}" in spec["command"] and "${program}" in spec["command"]
+    name = SWEEP_CONFIGS[program.name]
+    base = {"evaluate": ["checkpoint=x"], "distill": ["teacher_checkpoint=x"], "train_teacher": []}[name]
+    grid = []
+    for key, param in spec["parameters"].items():
+        values = param.get("values", [param.get("value", param.get("min"))])
+        grid.append([f"{key}={v}" for v in values])
+    for overrides in zip(*[g * max(map(len, grid)) for g in grid]):
+        cfg = compose(name, [*base, *[o for o in overrides if not o.split("=")[0] in ("checkpoint", "teacher_checkpoint")]])
+        for override in overrides:
+            key, value = override.split("=", 1)
+            if "." in key:
+                from omegaconf import OmegaConf
+
+                assert OmegaConf.select(cfg, key, throw_on_missing=False) is not None or value == "None", override

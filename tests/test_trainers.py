@@ -1,0 +1,129 @@
+"""Training helpers: EMA of weights, RNG state capture, warm-up, loggers (wandb offline without a network)."""
+import random
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from torchrl_cplan.trainers import (
+    ExponentialMovingAverage,
+    capture_rng_state,
+    make_logger,
+    parameters_fingerprint,
+    restore_rng_state,
+    wandb_mode,
+    warmup_schedule,
+)
+
+
+class TestExponentialMovingAverage:
+    def test_closed_form_without_warmup(self):
+        net = nn.Linear(3, 2)
+        ema = ExponentialMovingAverage(net, decay=0.9, warmup=False)
+        before = net.weight.detach().clone()
+        with torch.no_grad():
+            net.weight.add_(1.0)
+        ema.update(net)
+        torch.testing.assert_close(ema.module.weight, 0.9 * before + 0.1 * net.weight.detach())
+
+    def test_warmup_decay_and_raw_weights(self):
+        net = nn.Linear(3, 2)
+        ema = ExponentialMovingAverage(net, decay=0.999)
+        assert ema.current_decay() == pytest.approx(1 / 10)
+        ema.num_updates = 10_000
+        assert ema.current_decay() == 0.999
+        raw = ExponentialMovingAverage(net, decay=0.0)
+        with torch.no_grad():
+            net.weight.mul_(3.0)
+        raw.update(net)
+        torch.testing.assert_close(raw.module.weight, net.weight.detach())
+
+    def test_buffers_copied_and_no_grad(self):
+        net = nn.BatchNorm1d(4)
+        ema = ExponentialMovingAverage(net)
+        net.running_mean.fill_(2.0)
+        ema.update(net)
+        assert torch.equal(ema.module.running_mean, net.running_mean)
+        assert not any(p.requires_grad for p in ema.module.parameters())
+
+    def test_state_dict_round_trip(self):
+        net = nn.Linear(3, 2)
+        ema = ExponentialMovingAverage(net, decay=0.99)
+        for _ in range(3):
+            ema.update(net)
+        other = ExponentialMovingAverage(nn.Linear(3, 2), decay=0.5)
+        other.load_state_dict(ema.state_dict())
+        assert other.num_updates == 3 and other.decay == 0.99
+        assert torch.equal(other.module.weight, ema.module.weight)
+
+    def test_rejects_bad_decay(self):
+        with pytest.raises(ValueError, match="decay"):
+            ExponentialMovingAverage(nn.Linear(1, 1), decay=1.0)
+
+
+class TestRngState:
+    def test_restores_every_generator(self):
+        g = torch.Generator().manual_seed(3)
+        state = capture_rng_state({"replay_buffer": g})
+        first = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=g))
+        restore_rng_state(state, {"replay_buffer": g})
+        second = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=g))
+        assert torch.equal(first[0], second[0]) and np.array_equal(first[1], second[1])
+        assert first[2] == second[2] and torch.equal(first[3], second[3])
+
+    def test_missing_generator_is_an_error(self):
+        state = capture_rng_state({})
+        with pytest.raises(KeyError, match="replay_buffer"):
+            restore_rng_state(state, {"replay_buffer": torch.Generator()})
+
+
+class TestWarmupSchedule:
+    def test_linear_then_constant(self):
+        opt = torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=1.0)
+        sched = warmup_schedule(opt, 4)
+        lrs = []
+        for _ in range(6):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        assert lrs == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.0, 1.0])
+
+
+def test_parameters_fingerprint_changes_with_weights():
+    net = nn.Linear(2, 2)
+    a = parameters_fingerprint(net)
+    with torch.no_grad():
+        net.bias.add_(1e-3)
+    assert not torch.equal(a, parameters_fingerprint(net))
+
+
+class TestLoggers:
+    def test_wandb_auto_is_offline_without_key(self, monkeypatch, tmp_path):
+        monkeypatch.delenv("WANDB_API_KEY", raising=False)
+        monkeypatch.delenv("WANDB_MODE", raising=False)
+        monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc
+        assert wandb_mode("auto") == "offline"
+        with pytest.raises(ValueError, match="wandb mode"):
+            wandb_mode("sometimes")
+
+    def test_wandb_offline_writes_run_files(self, monkeypatch, tmp_path):
+        monkeypatch.delenv("WANDB_API_KEY", raising=False)
+        monkeypatch.delenv("WANDB_MODE", raising=False)
+        monkeypatch.setenv("HOME", str(tmp_path))
+        logger = make_logger("wandb", str(tmp_path / "logs"), "unit", config={"optim": {"lr": 1e-3}})
+        logger.log_scalar("train/loss", 0.5, step=1)
+        logger.experiment.finish()
+        runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))
+        assert runs and any(f.suffix == ".wandb" for f in runs[0].iterdir())
+
+    def test_csv_logs_scalars_and_config(self, tmp_path):
+        logger = make_logger("csv", str(tmp_path), "unit", config={"optim": {"lr": 1e-3}})
+        logger.log_scalar("train/loss", 0.25, step=3)
+        text = (tmp_path / "unit" / "scalars" / "train" / "loss.csv").read_text()
+        assert text.strip() == "3,0.25"
+        assert "lr" in (tmp_path / "unit" / "texts" / "hparams0.txt").read_text()
+
+    def test_unknown_backend(self, tmp_path):
+        with pytest.raises(ValueError, match="backend"):
+            make_logger("mlflowz", str(tmp_path), "x")
