@@ -37,3 +37,31 @@ def test_medium_replay_tiny_run(tmp_path, monkeypatch):
     sac = ds.storage.metadata["cplan"]["sac"]
     assert sac["env_steps"] == 400 and not sac["reached_target"] and sac["gradient_steps"] > 0
     assert [e[0] for e in sac["evaluations"]] == [200, 400] and np.isfinite(sac["final_eval_score"])
+
+
+def test_sac_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    from torchrl_cplan.data.generation import replay
+
+    checkpoint = tmp_path / "sac.pt"
+    calls = {"n": 0}
+    real_evaluate = replay._evaluate
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(replay, "_evaluate", interrupted)
+    try:
+        replay.run_sac_until("Hopper-v5", 1e9, 600, seed=0, config=TINY, checkpoint_path=checkpoint)
+    except KeyboardInterrupt:
+        pass
+    saved = torch.load(checkpoint, weights_only=False)
+    assert saved["frames"] == 200 and len(saved["evaluations"]) == 1
+    monkeypatch.setattr(replay, "_evaluate", real_evaluate)
+    data, info = replay.run_sac_until("Hopper-v5", 1e9, 600, seed=0, config=TINY, checkpoint_path=checkpoint)
+    assert info["env_steps"] == 600 and info["resumes"] == 1 and data.shape == (600,)
+    assert [e[0] for e in info["evaluations"]] == [200, 400, 600]
+    torch.testing.assert_close(data["observation"][:200], saved["transitions"]["observation"])
+    assert bool(data["next", "truncated"][199]) and bool(data["next", "done"][199])  # the cut episode ends there

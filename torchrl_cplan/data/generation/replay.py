@@ -8,6 +8,10 @@ policy is evaluated on a separate environment and training stops once the mean e
 behavior policy's return (its manifest D4RL score, sampled actions) or after ``max_steps`` frames. The buffer, in
 collection order, becomes the dataset; the number of environment steps and the final evaluation are recorded in its
 metadata. Observations pass through ``DoubleToFloat``: stored float32 values, widened to the float64 space.
+
+The run checkpoints itself (networks, optimiser, target networks, the transitions so far, counters, RNG state) after
+every evaluation, atomically, beside the dataset; an interrupted run resumes from there. The episode that was cut
+by the interruption ends as truncated in the data, and collection restarts with a fresh episode.
 """
 from __future__ import annotations
 
@@ -97,8 +101,24 @@ def _evaluate(env, actor, episodes: int) -> float:
     return float(np.mean(returns))
 
 
+def _save_checkpoint(path, state: dict) -> None:
+    import tempfile
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".sac-", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(state, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int = 0,
-                  config: SACReplayConfig | None = None, progress: bool = False) -> tuple[TensorDict, dict]:
+                  config: SACReplayConfig | None = None, progress: bool = False,
+                  checkpoint_path: str | os.PathLike | None = None) -> tuple[TensorDict, dict]:
     """Train SAC until the evaluation return reaches ``target_return`` or ``max_steps`` frames are collected.
 
     Args:
@@ -108,6 +128,7 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
         seed: seeds torch, the collector environment and the evaluation environment (``seed + 1``).
         config: :class:`SACReplayConfig`.
         progress: show a tqdm bar over frames.
+        checkpoint_path: where to checkpoint after every evaluation and resume from if the file exists.
 
     Returns:
         ``(transitions, info)``: the replay buffer content in collection order, a TensorDict of shape ``[N]`` with
@@ -135,13 +156,27 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
     target_updater = SoftUpdate(loss, eps=cfg.tau_polyak)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(max_steps), batch_size=cfg.batch_size)
-    collector = Collector(env, actor, frames_per_batch=min(cfg.frames_per_batch, max_steps), total_frames=max_steps,
-                          init_random_frames=min(cfg.init_random_frames, max_steps // 2), reset_at_each_iter=False,
-                          auto_register_policy_transforms=False)
-    collector.set_seed(seed)
-    frames, grad_steps, evaluations, next_eval = 0, 0, [], cfg.eval_every
-    final_return, reached = float("nan"), False
-    bar = tqdm(total=max_steps, desc=f"SAC {env_id}", disable=not progress, unit="step")
+    frames, grad_steps, evaluations, next_eval, resumes = 0, 0, [], cfg.eval_every, 0
+    if checkpoint_path is not None and os.path.exists(checkpoint_path):
+        state = torch.load(checkpoint_path, weights_only=False)
+        loss.load_state_dict(state["loss"])
+        optimiser.load_state_dict(state["optimiser"])
+        transitions = state["transitions"]
+        # The episode running at the interruption ends here (truncated); collection restarts with a new one.
+        transitions["next", "truncated"][-1] = True
+        transitions["next", "done"][-1] = True
+        buffer.extend(transitions)
+        frames, grad_steps, evaluations = state["frames"], state["grad_steps"], state["evaluations"]
+        next_eval, resumes = state["next_eval"], state["resumes"] + 1
+        torch.set_rng_state(state["torch_rng"])
+        env.set_seed(seed + 1000 * resumes)
+    random_frames = max(0, min(cfg.init_random_frames, max_steps // 2) - frames)
+    collector = Collector(env, actor, frames_per_batch=min(cfg.frames_per_batch, max_steps),
+                          total_frames=max(max_steps - frames, 1), init_random_frames=random_frames,
+                          reset_at_each_iter=False, auto_register_policy_transforms=False)
+    collector.set_seed(seed + 1000 * resumes)
+    final_return, reached = (evaluations[-1][1] if evaluations else float("nan")), False
+    bar = tqdm(total=max_steps, initial=frames, desc=f"SAC {env_id}", disable=not progress, unit="step")
     for batch in collector:
         batch = batch.reshape(-1)
         batch = batch[: max_steps - frames]
@@ -166,13 +201,19 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
             if final_return >= target_return:
                 reached = True
                 break
+            if checkpoint_path is not None:
+                _save_checkpoint(checkpoint_path, {
+                    "loss": loss.state_dict(), "optimiser": optimiser.state_dict(), "transitions": buffer[:frames],
+                    "frames": frames, "grad_steps": grad_steps, "evaluations": evaluations, "next_eval": next_eval,
+                    "resumes": resumes, "torch_rng": torch.get_rng_state(),
+                })
         if frames >= max_steps:
             break
     bar.close()
     collector.shutdown()
     info = {"env_steps": frames, "final_eval_return": final_return, "reached_target": reached,
             "target_return": float(target_return), "evaluations": evaluations, "gradient_steps": grad_steps,
-            "config": cfg.__dict__.copy()}
+            "resumes": resumes, "config": cfg.__dict__.copy()}
     return buffer[:frames], info
 
 
@@ -249,7 +290,9 @@ def generate_medium_replay(task: str, dataset_id: str, n_steps: int, seed: int =
     lo, hi = REFERENCE_SCORES[task]
     target_return = lo + target_score / 100.0 * (hi - lo)
     env_id = LOCOMOTION_ENVS[task]
-    data, info = run_sac_until(env_id, target_return, n_steps, seed, config, progress)
+    final = dataset_path(dataset_id, root)
+    checkpoint = final.parent / f".{final.name}.sac-checkpoint-seed{seed}.pt"
+    data, info = run_sac_until(env_id, target_return, n_steps, seed, config, progress, checkpoint_path=checkpoint)
     info["final_eval_score"] = 100.0 * (info["final_eval_return"] - lo) / (hi - lo)
     import gymnasium as gym
 
@@ -270,4 +313,6 @@ def generate_medium_replay(task: str, dataset_id: str, n_steps: int, seed: int =
                 "note": DISCLAIMER,
             },
         })
+    if checkpoint.exists():
+        checkpoint.unlink()
     return dataset_id
