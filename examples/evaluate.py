@@ -65,6 +65,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         return_plan=bool(ev.draw_plans),
     )
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
+    threads = torch.get_num_threads()
     env = utils.make_eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
                               max_episode_steps=ev.max_episode_steps, device=device)
     max_steps = int(ev.max_episode_steps or _registered_max_steps(checkpoint["dataset"]))
@@ -90,6 +91,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                          "observation": rollout["observation"][0].cpu().numpy()}
     bar.close()
     env.close()
+    torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
     returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
         else np.asarray(returns)
     scores = np.asarray(normalized_score(checkpoint["dataset"]["task"], returns))
@@ -232,8 +234,10 @@ def run(cfg: DictConfig) -> dict:
         files["plot"] = str(out.with_name(out.stem + "_vs_N.png"))
         plot(results, Path(files["plot"]), task)
         if str(task).startswith("pointmaze") and cfg.eval.draw_plans:
+            drawn = {todo[0], *[("dd", max(cfg.eval.dd_steps))] * bool(cfg.eval.compare and cfg.eval.dd_steps)}
+            drawn |= {("cp", 2)} if cfg.eval.compare else set()
             for r in results:
-                if r["_plans"] is not None and (r["method"], r["num_steps"]) in (todo[0], ("dd", max(cfg.eval.dd_steps))):
+                if r["_plans"] is not None and (r["method"], r["num_steps"]) in drawn:
                     name = f"plans_{r['method']}_N{r['num_steps']}"
                     files[name] = str(out.with_name(f"{out.stem}_{name}.png"))
                     draw_maze_plans(r, checkpoint["dataset"], Path(files[name]))
