@@ -18,7 +18,7 @@ teacher:
   - train.checkpoint_every=500
 distill:
   - replay_buffer.batch_size=128
-  - train.steps=1000
+  - train.steps=800
   - train.checkpoint_every=500
 evaluate:
   - eval.compare=true
