@@ -40,7 +40,7 @@ def train(cfg: DictConfig) -> str:
     resume = utils.load_resume(cfg, "distill")
     ds = source["dataset"]
     data = utils.make_offline_data(ds["id"], ds.get("goal_key"), cfg.dataset.datasets_root or ds.get("datasets_root"),
-                                   cfg.dataset.cache_root)
+                                   cfg.dataset.cache_root, ctx=ctx)
     model = source["model"]
     utils.check_fits(model, data, cfg.teacher_checkpoint)
     teacher_cfg = source["config"]

@@ -35,7 +35,8 @@ from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
 def train(cfg: DictConfig) -> str:
     """Runs stage 1 and returns the checkpoint path."""
     ctx = utils.setup(cfg)
-    data = utils.make_offline_data(cfg.env.dataset_id, cfg.env.goal_key, cfg.env.datasets_root, cfg.env.cache_root)
+    data = utils.make_offline_data(cfg.env.dataset_id, cfg.env.goal_key, cfg.env.datasets_root, cfg.env.cache_root,
+                                   ctx=ctx)
     resume = utils.load_resume(cfg, "teacher")
     model = utils.make_model_config(cfg, data)
     if resume is not None:

@@ -79,11 +79,22 @@ def goal_augmented(data: OfflineDataset, goal_key: str) -> OfflineDataset:
 
 
 def make_offline_data(dataset_id: str, goal_key: str | None = None, datasets_root: str | None = None,
-                      cache_root: str | None = None) -> OfflineDataset:
-    """Loads the dataset (a clear ``FileNotFoundError`` naming how to generate it when it is not there)."""
+                      cache_root: str | None = None, ctx: DistributedContext | None = None) -> OfflineDataset:
+    """Loads the dataset (a clear ``FileNotFoundError`` naming how to generate it when it is not there).
+
+    Under torchrun the main rank converts (or opens) the cache first and the other ranks open it after a barrier, so
+    that no two processes build the same cache entry at once.
+    """
     if datasets_root:
         os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(os.path.expanduser(datasets_root))
-    data = load_dataset(dataset_id, cache_root=cache_root)
+    distributed = ctx is not None and ctx.enabled
+    if distributed and not ctx.is_main:
+        ctx.barrier()
+    try:
+        data = load_dataset(dataset_id, cache_root=cache_root)
+    finally:
+        if distributed and ctx.is_main:
+            ctx.barrier()  # also on failure: the other ranks then fail with the same clear error
     return goal_augmented(data, goal_key) if goal_key else data
 
 

@@ -82,7 +82,8 @@ def write_cache(path: Path, data: TensorDictBase, meta: dict) -> tuple[TensorDic
     """Writes ``data`` (memory-mapped) and ``meta`` to ``path`` atomically and returns the memory-mapped copy.
 
     The entry is written to ``<parent>/.tmp-<name>-<uuid>`` and renamed to ``path``; on any exception the temporary
-    folder is removed and an existing entry at ``path`` is left untouched.
+    folder is removed and an existing entry at ``path`` is left untouched. An entry of the same source that another
+    process installed in the meantime is kept (never swapped under a reader) and returned instead.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     _sweep_stale_tmp(path.parent)
@@ -93,6 +94,10 @@ def write_cache(path: Path, data: TensorDictBase, meta: dict) -> tuple[TensorDic
         data.memmap(tmp / _DATA, num_threads=0)
         with open(tmp / _META, "w") as f:
             json.dump(meta, f, indent=1, default=str)
+        installed = read_cache(path, meta.get("fingerprint"))
+        if installed is not None:  # a concurrent conversion of the same source finished first: use its entry
+            shutil.rmtree(tmp, ignore_errors=True)
+            return installed
         old = None
         if path.exists():  # a stale entry: moved aside, deleted once the new one is in place
             old = path.parent / f"{_TMP_PREFIX}{path.name}-old-{uuid.uuid4().hex}"
