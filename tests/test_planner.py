@@ -219,6 +219,7 @@ class TestTrajectoryPlanner:
         assert type(cp) is type(dd)
         assert cp.inverse_dynamics is dd.inverse_dynamics and cp.normalizer is dd.normalizer
         assert (cp.network_calls, dd.network_calls) == (2, 39)
+        assert ConsistencyPlanSampler(40).network_calls == 40  # the paper's largest N
         same = ("horizon", "history_length", "target_return", "guidance_scale", "in_keys", "out_keys", "goal_key")
         assert all(getattr(cp, k) == getattr(dd, k) for k in same)
 

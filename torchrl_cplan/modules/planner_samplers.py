@@ -66,8 +66,8 @@ class ConsistencyPlanSampler:
         sigma_max: float = 80.0,
         rho: float = 7.0,
     ):
-        if times is None:
-            times = consistency_times(num_steps, num_scales, sigma_min, sigma_max, rho)
+        if times is None:  # a grid with at least num_steps + 1 points, so that any N has distinct times
+            times = consistency_times(num_steps, max(num_scales, num_steps + 1), sigma_min, sigma_max, rho)
         self.times = [float(t) for t in times]
         if not self.times:
             raise ValueError("times must hold at least one time.")
