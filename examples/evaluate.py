@@ -84,8 +84,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             env_time += time.perf_counter() - start
             env_steps += rollout.numel()
             ret, succ = first_episode_returns(rollout.cpu())
-            returns.extend(ret.tolist())
-            successes.extend(succ.tolist())
+            returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
+            successes.extend(np.atleast_1d(succ).tolist())
             if plans is None and ev.draw_plans and "plan" in rollout.keys():
                 plans = {"plan": rollout["plan"][0].cpu().numpy(),
                          "observation": rollout["observation"][0].cpu().numpy()}
