@@ -4,3 +4,18 @@ from torchrl_cplan.data.dataset import OfflineDataset, load_dataset
 from torchrl_cplan.data.windows import make_transition_buffer, make_window_buffer, return_to_go
 from torchrl_cplan.data.scores import REFERENCE_SCORES, normalized_score, reference_scores
 from torchrl_cplan.data.generation import RECIPES, get_recipe, make_dataset
+
+__all__ = [
+    "Normalizer",
+    "OfflineDataset",
+    "REFERENCE_SCORES",
+    "RECIPES",
+    "get_recipe",
+    "load_dataset",
+    "make_dataset",
+    "make_transition_buffer",
+    "make_window_buffer",
+    "normalized_score",
+    "reference_scores",
+    "return_to_go",
+]

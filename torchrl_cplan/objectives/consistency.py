@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import append_dims, check_finite
@@ -93,10 +92,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         self.teacher_network_params = TensorDictParams(teacher_params, no_convert=True)
         self.__dict__["teacher_network"] = teacher
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        return [keys.observation, keys.return_to_go, keys.mask]
+    in_keys = EDMLoss.in_keys  # the same window keys as the teacher's loss
 
     @property
     def out_keys(self) -> list[str]:
