@@ -135,12 +135,7 @@ def train(cfg: DictConfig) -> str:
             if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
                 utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
     bar.close()
-    utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
-    utils.check_replicas(objective, ctx, f"{cfg.run_dir}/replicas.json")
-    ctx.close()
-    if stop.requested:
-        raise KeyboardInterrupt(f"interrupted at step {step}; checkpoint written to {cfg.checkpoint.path}")
-    return str(cfg.checkpoint.path)
+    return utils.finish(cfg, payload(), objective, ctx, interrupted=stop.requested, step=step)
 
 
 @hydra.main(config_path="config", config_name="train_teacher", version_base=None)

@@ -267,6 +267,17 @@ def write_checkpoint(path: str | os.PathLike, payload: dict, ctx: DistributedCon
     ctx.barrier()
 
 
+def finish(cfg: DictConfig, payload: dict, module: nn.Module, ctx: DistributedContext, *, interrupted: bool,
+           step: int) -> str:
+    """End of a training stage: the final checkpoint, the replica check, then ``KeyboardInterrupt`` if interrupted."""
+    write_checkpoint(cfg.checkpoint.path, payload, ctx)
+    check_replicas(module, ctx, f"{cfg.run_dir}/replicas.json")
+    ctx.close()
+    if interrupted:
+        raise KeyboardInterrupt(f"interrupted at step {step}; checkpoint written to {cfg.checkpoint.path}")
+    return str(cfg.checkpoint.path)
+
+
 class Throughput:
     """Steps per second over the last logging interval."""
 
