@@ -256,3 +256,26 @@ def test_sweep_parameters_are_valid_overrides(sweep):
                 from omegaconf import OmegaConf
 
                 assert OmegaConf.select(cfg, key, throw_on_missing=False) is not None or value == "None", override
+
+
+class TestQuickstart:
+    def test_smoke_every_stage_and_the_table(self, tmp_path):
+        tiny = {
+            "teacher": ["network.dim=8", "network.dim_mults=[1,2]", "network.inverse_dynamics_hidden=[16]",
+                        "replay_buffer.batch_size=8", "replay_buffer.horizon=8", "replay_buffer.history_length=2",
+                        "train.steps=4", "logger.progress=false"],
+            "distill": ["replay_buffer.batch_size=8", "train.steps=3", "loss.num_scales=8", "logger.progress=false"],
+            "evaluate": ["eval.compare=true", "eval.episodes=2", "eval.num_envs=2", "eval.cp_steps=[1,2]",
+                         "eval.dd_steps=[2]", "eval.max_episode_steps=20", "logger.progress=false"],
+        }
+        overrides = [f"run_dir={tmp_path}", "dataset.steps=3000"]
+        overrides += [f"{stage}=[{','.join(repr(o).replace(chr(39), chr(34)) for o in items)}]"
+                      for stage, items in tiny.items()]
+        proc = run_example("quickstart.py", overrides, timeout=300)
+        for row in ("consistency (CP)           1", "consistency (CP)           2", "Decision Diffuser (DD)     2"):
+            assert row in proc.stdout
+        assert (tmp_path / "quickstart.txt").is_file() and (tmp_path / "evaluate" / "results_vs_N.png").is_file()
+        assert (tmp_path / "teacher" / "checkpoint.pt").is_file() and (tmp_path / "distill" / "checkpoint.pt").is_file()
+        # a second run skips the finished stages
+        again = run_example("quickstart.py", overrides, timeout=300)
+        assert "teacher" not in again.stdout.split("stage times (s):")[1].split("\n")[0]
