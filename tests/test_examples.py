@@ -200,11 +200,18 @@ class TestBadInput:
 
 def test_ddp_two_processes_keep_identical_weights(datasets, tmp_path):
     env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29631",
+    # --standalone: torchrun picks a free local port (a fixed one can be held by another run's leftovers)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            str(EXAMPLES / "train_teacher.py"), *data_overrides(datasets), *TINY_NET, *COMMON, "logger=none",
            f"run_dir={tmp_path}", "train.steps=3"]
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # no worker is left behind
+        raise
+    assert proc.returncode == 0, stderr[-3000:]
     replicas = json.loads((tmp_path / "replicas.json").read_text())
     assert replicas["world_size"] == 2
     assert replicas["fingerprints"][0] == replicas["fingerprints"][1]
