@@ -101,21 +101,6 @@ def _evaluate(env, actor, episodes: int) -> float:
     return float(np.mean(returns))
 
 
-def _save_checkpoint(path, state: dict) -> None:
-    import tempfile
-
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".sac-", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int = 0,
                   config: SACReplayConfig | None = None, progress: bool = False,
                   checkpoint_path: str | os.PathLike | None = None) -> tuple[TensorDict, dict]:
@@ -202,7 +187,9 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
                 reached = True
                 break
             if checkpoint_path is not None:
-                _save_checkpoint(checkpoint_path, {
+                from torchrl_cplan.checkpoint import atomic_torch_save
+
+                atomic_torch_save(checkpoint_path, {
                     "loss": loss.state_dict(), "optimiser": optimiser.state_dict(), "transitions": buffer[:frames],
                     "frames": frames, "grad_steps": grad_steps, "evaluations": evaluations, "next_eval": next_eval,
                     "resumes": resumes, "torch_rng": torch.get_rng_state(),
