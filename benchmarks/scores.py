@@ -168,8 +168,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
              f"run_dir={work / 'distill'}", f"train.steps={args.distill_steps}",
              f"checkpoint.resume={str(student.is_file()).lower()}"], log)
 
-    # 4. both planners, 5. behaviour cloning
-    results = evaluate(student, work / "eval", args, [1, 2], [20], args.episodes, log)
+    # 4. both planners (every N of Figure 2 on --figure-task), 5. behaviour cloning
+    cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
+    results = evaluate(student, work / "eval", args, cp_steps, dd_steps, args.episodes, log)
     bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json")
     entries = [{
         "task": task, "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]], "steps": r["num_steps"],
@@ -186,6 +187,47 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     return entries
 
 
+def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
+    """Normalised score against N for both planners on ``task`` (the paper's Figure 2), seeds pooled by mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    entries = [e for e in payload["entries"] if e["task"] == task and e["steps"] is not None]
+    if not entries:
+        return
+    fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 3.8))
+    names = {"decision_diffuser": "Decision Diffuser (Heun + CFG)", "consistency": "consistency planner"}
+    for planner, marker in (("decision_diffuser", "s"), ("consistency", "o")):
+        steps = sorted({e["steps"] for e in entries if e["planner"] == planner})
+        if not steps:
+            continue
+        rows = [[e for e in entries if e["planner"] == planner and e["steps"] == n] for n in steps]
+        mean = [np.mean([e["normalized_score_mean"] for e in r]) for r in rows]
+        std = [np.mean([e["normalized_score_std"] for e in r]) for r in rows]
+        ax_score.errorbar(steps, mean, yerr=std, marker=marker, capsize=3, label=names[planner])
+        ax_time.plot(steps, [np.median([e["ms_per_action"] for e in r]) for r in rows], marker=marker,
+                     label=names[planner])
+    bc = [e["normalized_score_mean"] for e in payload["entries"]
+          if e["task"] == task and e["planner"] == "behaviour_cloning"]
+    if bc:
+        ax_score.axhline(np.mean(bc), color="gray", ls="--", label="behaviour cloning")
+    seeds = sorted({s for e in entries for s in e["seeds"]})
+    for ax in (ax_score, ax_time):
+        ax.set_xscale("log")
+        ax.set_xlabel("sampling steps N (network evaluations per action: N for CP, 2N - 1 for DD)")
+    ax_score.set_ylabel("normalised score")
+    ax_score.set_title(f"{task} (D4RL-style data), seeds {seeds}")
+    ax_time.set_ylabel("ms per action (batch of environments)")
+    ax_time.set_yscale("log")
+    ax_score.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
@@ -196,6 +238,9 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--figure-task", default="hopper-medium-expert", help="task evaluated over every N (Figure 2)")
+    parser.add_argument("--figure-cp-steps", nargs="+", type=int, default=[1, 2, 4, 8])
+    parser.add_argument("--figure-dd-steps", nargs="+", type=int, default=[1, 2, 5, 10, 20])
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument("--datasets-root", default=os.environ.get("MINARI_DATASETS_PATH",
@@ -214,9 +259,11 @@ def main(argv=None):
             payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
             payload["entries"].extend(entries)
             payload["settings"] = {k: getattr(args, k) for k in (
-                "teacher_steps", "eval_every", "distill_steps", "episodes", "curve_episodes", "data_steps")}
+                "teacher_steps", "eval_every", "distill_steps", "episodes", "curve_episodes", "data_steps",
+                "figure_task", "figure_cp_steps", "figure_dd_steps")}
             payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
             write_json(out, payload)
+            plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))
             print(f"{task} seed {seed}: " + ", ".join(
                 f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
 

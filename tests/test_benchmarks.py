@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -24,3 +26,67 @@ def test_latency_script_writes_its_fields(tmp_path):
     assert result["speedup_cp2_vs_dd20"]["cpu/batch1"] > 1
     assert result["cp2_over_limit"]["cpu/batch1"] > 0
     assert out.with_suffix(".png").exists()
+
+
+def _load(name):
+    import importlib.util
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(f"_bench_{name}", ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _payload():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    episodes, entries = {}, []
+    for seed in (0, 1):
+        for planner, steps, ms in (("decision_diffuser", 20, 120.0), ("consistency", 1, 8.0),
+                                   ("consistency", 2, 12.0), ("behaviour_cloning", None, None)):
+            scores = rng.normal(50 + 10 * seed + (steps or 0), 5, size=20)
+            episodes.setdefault((planner, steps), []).append(scores)
+            entries.append({"task": "hopper-medium-expert", "planner": planner, "steps": steps, "seeds": [seed],
+                            "normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),
+                            "episodes": 20, "ms_per_action": ms, "teacher_steps": 9000})
+    return {"date": "2026-12-13", "entries": entries}, episodes
+
+
+def test_report_pools_seeds_exactly():
+    import numpy as np
+
+    report = _load("report")
+    payload, episodes = _payload()
+    for (planner, steps), arrays in episodes.items():
+        mean, std, n = report.pooled(report.cell(payload["entries"], planner, steps))
+        assert n == 40
+        assert mean == pytest.approx(np.mean([a.mean() for a in arrays]))
+        assert std == pytest.approx(np.concatenate(arrays).std())
+    text = report.table(payload)
+    row = next(line for line in text.splitlines() if line.startswith("| hopper-medium-expert"))
+    cp2, dd20 = (np.mean([a.mean() for a in episodes[k]]) for k in (("consistency", 2), ("decision_diffuser", 20)))
+    assert f"{cp2 - dd20:+.1f}" in row and "| 0,1 | 9000 |" in row and "111.8 / 107.5 / 52.5" in row
+    assert "D4RL-style" in text
+
+
+def test_report_rewrites_only_its_block(tmp_path):
+    report = _load("report")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\nbefore\n{report.START}\nold table\n{report.END}\nafter\n")
+    report.rewrite_readme(readme, "new table")
+    assert readme.read_text() == f"# title\nbefore\n{report.START}\nnew table\n{report.END}\nafter\n"
+    readme.write_text("no markers\n")
+    with pytest.raises(ValueError, match="scores-table"):
+        report.rewrite_readme(readme, "x")
+    assert readme.read_text() == "no markers\n"
+
+
+def test_score_against_steps_plot(tmp_path):
+    scores = _load("scores")
+    payload, _ = _payload()
+    scores.plot_score_vs_steps(payload, "hopper-medium-expert", tmp_path / "fig.png")
+    assert (tmp_path / "fig.png").stat().st_size > 0
+    scores.plot_score_vs_steps(payload, "walker2d-medium-expert", tmp_path / "none.png")  # no entries: no figure
+    assert not (tmp_path / "none.png").exists()

@@ -1,0 +1,116 @@
+"""The README's score table, rendered from ``benchmarks/results/scores.json`` (never typed by hand).
+
+    python benchmarks/report.py                      # print the markdown table
+    python benchmarks/report.py --readme README.md   # rewrite the block between the scores-table markers
+
+Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
+episodes of all seeds pooled. The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for
+reference only: ours are measured on D4RL-style data generated here on Gymnasium v5 and PointMaze.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+START, END = "<!-- scores-table:start -->", "<!-- scores-table:end -->"
+
+# The paper's Table 1 (DD, "Ours" = CP N = 2, BC) and Table 2 (Maze2D: Diffuser in the DD column, no BC given).
+PAPER = {
+    "hopper-medium-expert": {"dd": 111.8, "cp": 107.5, "bc": 52.5},
+    "hopper-medium": {"dd": 79.3, "cp": 87.8, "bc": 52.9},
+    "hopper-medium-replay": {"dd": 100.0, "cp": 97.8, "bc": 18.1},
+    "walker2d-medium-expert": {"dd": 108.8, "cp": 109.8, "bc": 107.5},
+    "halfcheetah-medium-expert": {"dd": 90.6, "cp": 94.0, "bc": 55.2},
+    "pointmaze-umaze": {"dd": 113.9, "cp": 122.7, "bc": None},
+}
+COLUMNS = (("decision_diffuser", 20, "DD N=20"), ("consistency", 1, "CP N=1"), ("consistency", 2, "CP N=2"),
+           ("behaviour_cloning", None, "BC"))
+
+
+def pooled(entries: list[dict]) -> tuple[float, float, int]:
+    """(mean of the seed means, std over all episodes pooled, total episodes) of one cell's entries."""
+    n = sum(e["episodes"] for e in entries)
+    mean = sum(e["normalized_score_mean"] for e in entries) / len(entries)
+    second = sum(e["episodes"] * (e["normalized_score_std"] ** 2 + e["normalized_score_mean"] ** 2)
+                 for e in entries) / n
+    episode_mean = sum(e["episodes"] * e["normalized_score_mean"] for e in entries) / n
+    return mean, math.sqrt(max(second - episode_mean ** 2, 0.0)), n
+
+
+def cell(entries: list[dict], planner: str, steps) -> list[dict]:
+    return [e for e in entries if e["planner"] == planner and (steps is None or e["steps"] == steps)]
+
+
+def table(payload: dict) -> str:
+    """The markdown table: one row per task, ours then the paper's, and CP N=2 minus DD N=20."""
+    entries = payload["entries"]
+    tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
+    tasks += sorted({e["task"] for e in entries} - set(tasks))
+    head = ["task", "seeds", "teacher steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "ms/action DD20 / CP2",
+            "paper DD / CP / BC"]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    for task in tasks:
+        rows = [e for e in entries if e["task"] == task]
+        seeds = sorted({s for e in rows for s in e["seeds"]})
+        teacher = sorted({e["teacher_steps"] for e in rows if e.get("teacher_steps") is not None})
+        values, means = [], {}
+        for planner, steps, _ in COLUMNS:
+            found = cell(rows, planner, steps)
+            if not found:
+                values.append("–")
+                continue
+            mean, std, n = pooled(found)
+            means[(planner, steps)] = mean
+            values.append(f"{mean:.1f} ± {std:.1f}")
+        gap = ("–" if not {("consistency", 2), ("decision_diffuser", 20)} <= set(means)
+               else f"{means[('consistency', 2)] - means[('decision_diffuser', 20)]:+.1f}")
+        ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
+        ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
+        paper = PAPER.get(task, {})
+        ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))
+        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), ",".join(map(str, teacher)) or "–",
+                                        *values, gap, ms, ref]) + " |")
+    episodes = sorted({e["episodes"] for e in entries})
+    lines.append("")
+    lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), cpu preset, "
+                 f"{'/'.join(map(str, episodes))} evaluation episodes per seed, date {payload.get('date', '?')}; "
+                 "the paper's columns are its Tables 1 and 2 (D4RL v2 files; for PointMaze U-Maze its Maze2D "
+                 "U-Maze row with Diffuser in the DD column) and are not the same measurement.")
+    return "\n".join(lines)
+
+
+def rewrite_readme(readme: Path, text: str) -> None:
+    """Replace the block between the markers, atomically (a temporary file, then a rename)."""
+    body = readme.read_text()
+    if START not in body or END not in body or body.index(START) > body.index(END):
+        raise ValueError(f"{readme} has no {START} ... {END} block to rewrite")
+    new = body[: body.index(START) + len(START)] + "\n" + text + "\n" + body[body.index(END):]
+    fd, tmp = tempfile.mkstemp(dir=readme.parent, prefix=f".{readme.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(new)
+    os.replace(tmp, readme)
+
+
+def main(argv=None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scores", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
+    parser.add_argument("--readme", default=None, help="rewrite this README's scores-table block")
+    args = parser.parse_args(argv)
+    path = Path(args.scores)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: run benchmarks/scores.py first")
+    text = table(json.loads(path.read_text()))
+    if args.readme:
+        rewrite_readme(Path(args.readme), text)
+    else:
+        print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()
