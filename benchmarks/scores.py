@@ -199,7 +199,8 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     if not entries:
         return
     fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 3.8))
-    names = {"decision_diffuser": "Decision Diffuser (Heun + CFG)", "consistency": "consistency planner"}
+    names = {"decision_diffuser": "Decision Diffuser (Heun + CFG: 2N - 1 guided forwards)",
+             "consistency": "consistency planner (N forwards)"}
     for planner, marker in (("decision_diffuser", "s"), ("consistency", "o")):
         steps = sorted({e["steps"] for e in entries if e["planner"] == planner})
         if not steps:
@@ -217,12 +218,40 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     seeds = sorted({s for e in entries for s in e["seeds"]})
     for ax in (ax_score, ax_time):
         ax.set_xscale("log")
-        ax.set_xlabel("sampling steps N (network evaluations per action: N for CP, 2N - 1 for DD)")
+        ax.set_xlabel("sampling steps N")
     ax_score.set_ylabel("normalised score")
     ax_score.set_title(f"{task} (D4RL-style data), seeds {seeds}")
     ax_time.set_ylabel("ms per action (batch of environments)")
     ax_time.set_yscale("log")
     ax_score.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_teacher_curves(payload: dict, path: Path) -> None:
+    """Decision Diffuser N = 20 score of each kept teacher checkpoint against training steps, per task and seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    for e in payload["entries"]:
+        if e.get("score_vs_teacher_steps"):
+            curves[(e["task"], tuple(e["seeds"]))] = e["score_vs_teacher_steps"]
+    if not curves:
+        return
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for (task, seeds), curve in sorted(curves.items()):
+        points = [c for c in curve if "normalized_score_mean" in c]
+        ax.errorbar([c["step"] for c in points], [c["normalized_score_mean"] for c in points],
+                    yerr=[c["normalized_score_std"] for c in points], marker="o", capsize=3,
+                    label=f"{task} seed {','.join(map(str, seeds))}")
+    ax.set_xlabel("teacher training steps (cpu preset, batch 256)")
+    ax.set_ylabel("normalised score, DD N = 20")
+    ax.set_title("score against training steps (D4RL-style data)")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -264,6 +293,7 @@ def main(argv=None):
             payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
             write_json(out, payload)
             plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))
+            plot_teacher_curves(payload, out.with_name("scores_vs_teacher_steps.png"))
             print(f"{task} seed {seed}: " + ", ".join(
                 f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
 

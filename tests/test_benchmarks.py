@@ -50,7 +50,11 @@ def _payload():
             episodes.setdefault((planner, steps), []).append(scores)
             entries.append({"task": "hopper-medium-expert", "planner": planner, "steps": steps, "seeds": [seed],
                             "normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),
-                            "episodes": 20, "ms_per_action": ms, "teacher_steps": 9000})
+                            "episodes": 20, "ms_per_action": ms, "teacher_steps": 9000,
+                            "score_vs_teacher_steps": [{"step": 3000, "normalized_score_mean": 30.0,
+                                                        "normalized_score_std": 4.0, "episodes": 5},
+                                                       {"step": 6000, "normalized_score_mean": 45.0,
+                                                        "normalized_score_std": 3.0, "episodes": 5}]})
     return {"date": "2026-12-13", "entries": entries}, episodes
 
 
@@ -90,3 +94,5 @@ def test_score_against_steps_plot(tmp_path):
     assert (tmp_path / "fig.png").stat().st_size > 0
     scores.plot_score_vs_steps(payload, "walker2d-medium-expert", tmp_path / "none.png")  # no entries: no figure
     assert not (tmp_path / "none.png").exists()
+    scores.plot_teacher_curves(payload, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 0
