@@ -14,8 +14,9 @@ Results are merged into ``benchmarks/results/scores.json`` as each (task, seed) 
 machine, the versions and the seeds. These are D4RL-style datasets generated on Gymnasium v5 and PointMaze, NOT
 the D4RL files: the paper's numbers are for reference only.
 
-    nohup python benchmarks/scores.py > runs/scores.log 2>&1 &          # all tasks, resumes where it stopped
-    python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0 --teacher-steps 2000 --eval-every 1000
+    nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
+    python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
+    python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 --distill-steps 500
 """
 from __future__ import annotations
 
@@ -261,9 +262,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds (default: per task)")
-    parser.add_argument("--teacher-steps", type=int, default=30000)
-    parser.add_argument("--eval-every", type=int, default=10000)
-    parser.add_argument("--distill-steps", type=int, default=5000)
+    parser.add_argument("--teacher-steps", type=int, default=9000)
+    parser.add_argument("--eval-every", type=int, default=3000)
+    parser.add_argument("--distill-steps", type=int, default=2000)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
@@ -278,24 +279,31 @@ def main(argv=None):
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
     args = parser.parse_args(argv)
     out = Path(args.out)
-    for task in args.tasks:
-        for seed in (args.seeds if args.seeds is not None else TASKS[task]):
-            entries = run_task(task, seed, args)
-            payload = load_json(out, None) or header("cpu", entries=[], note=(
-                "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
-                "cpu preset, trained on this machine"))
-            payload.update({k: v for k, v in header("cpu").items() if k in ("command", "date", "machine", "versions")})
-            payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
-            payload["entries"].extend(entries)
-            payload["settings"] = {k: getattr(args, k) for k in (
-                "teacher_steps", "eval_every", "distill_steps", "episodes", "curve_episodes", "data_steps",
-                "figure_task", "figure_cp_steps", "figure_dd_steps")}
-            payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
-            write_json(out, payload)
-            plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))
-            plot_teacher_curves(payload, out.with_name("scores_vs_teacher_steps.png"))
-            print(f"{task} seed {seed}: " + ", ".join(
-                f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
+
+    def seeds_of(task: str) -> list[int]:
+        return args.seeds if args.seeds is not None else TASKS[task]
+
+    # round by round: the first seed of every task, then the second, ...
+    runs = sorted(((t, s) for t in args.tasks for s in seeds_of(t)), key=lambda r: seeds_of(r[0]).index(r[1]))
+    for task, seed in runs:
+        entries = run_task(task, seed, args)
+        payload = load_json(out, None) or header("cpu", entries=[], note=(
+            "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
+            "cpu preset, trained on this machine"))
+        payload.update({k: v for k, v in header("cpu").items() if k in ("command", "date", "machine", "versions")})
+        payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
+        for e in entries:  # each task's own command: tasks may come from different invocations and sessions
+            e["command"] = header("cpu")["command"]
+        payload["entries"].extend(entries)
+        payload["settings"] = {k: getattr(args, k) for k in (
+            "teacher_steps", "eval_every", "distill_steps", "episodes", "curve_episodes", "data_steps",
+            "figure_task", "figure_cp_steps", "figure_dd_steps")}
+        payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
+        write_json(out, payload)
+        plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))
+        plot_teacher_curves(payload, out.with_name("scores_vs_teacher_steps.png"))
+        print(f"{task} seed {seed}: " + ", ".join(
+            f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
 
 
 if __name__ == "__main__":
