@@ -69,7 +69,7 @@ def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes
                   else ["planner=dd", f"planner.num_steps={dd_steps[0]}"])
         run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}", *points,
              f"eval.episodes={episodes}",
-             f"eval.num_envs={min(episodes, 10)}", f"num_threads={args.threads}", "logger=csv",
+             f"eval.num_envs={min(episodes, 20)}", f"num_threads={args.threads}", "logger=csv",
              "logger.progress=false", "eval.draw_plans=false"], log)
     return json.loads(out.read_text())["results"]
 
@@ -104,7 +104,7 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
         def make_env_transforms(self):
             return Compose()
 
-    env = utils.make_eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 10))
+    env = utils.make_eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20))
     max_steps = int(evaluate_example._registered_max_steps(ds))
     returns, start, threads = [], time.perf_counter(), torch.get_num_threads()
     env.set_seed(seed)
