@@ -51,13 +51,15 @@ def table(payload: dict) -> str:
     entries = payload["entries"]
     tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
     tasks += sorted({e["task"] for e in entries} - set(tasks))
-    head = ["task", "seeds", "teacher steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "ms/action DD20 / CP2",
+    head = ["task", "seeds", "teacher / student steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "ms/action DD20 / CP2",
             "paper DD / CP / BC"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for task in tasks:
         rows = [e for e in entries if e["task"] == task]
         seeds = sorted({s for e in rows for s in e["seeds"]})
         teacher = sorted({e["teacher_steps"] for e in rows if e.get("teacher_steps") is not None})
+        student = sorted({e["distill_steps"] for e in rows
+                          if e["planner"] == "consistency" and e.get("distill_steps") is not None})
         values, means = [], {}
         for planner, steps, _ in COLUMNS:
             found = cell(rows, planner, steps)
@@ -73,7 +75,8 @@ def table(payload: dict) -> str:
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})
         ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))
-        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), ",".join(map(str, teacher)) or "–",
+        steps = f"{','.join(map(str, teacher)) or '–'} / {','.join(map(str, student)) or '–'}"
+        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps,
                                         *values, gap, ms, ref]) + " |")
     episodes = sorted({e["episodes"] for e in entries})
     lines.append("")

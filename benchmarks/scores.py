@@ -3,11 +3,14 @@
 For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage resumes or is skipped when done):
 
 1. the dataset (``cplan data make``; Table 4's size unless ``--data-steps``);
-2. the teacher with the cpu preset, in chunks of ``--eval-every`` steps up to ``--teacher-steps``; after each chunk
-   the teacher's checkpoint is kept and scored (Decision Diffuser, N = 20, ``--curve-episodes`` episodes): the
-   score against training steps and wall time;
-3. the student distilled from the best teacher checkpoint (``--distill-steps``);
-4. the evaluation: Decision Diffuser N = 20 and the consistency planner N = 1 and 2, ``--episodes`` episodes;
+2. the teacher with the cpu preset, in chunks of ``--eval-every`` steps up to ``--teacher-steps``; each chunk's
+   checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes`` episodes on ``--curve-seed``):
+   the score against training steps and wall time;
+3. the student distilled from the best teacher checkpoint, in chunks of ``--distill-eval-every`` up to
+   ``--distill-steps``, each chunk scored the same way with the consistency planner at N = 2;
+4. the evaluation on seed 0 (not the seed that picked the checkpoints): Decision Diffuser N = 20 from the best
+   teacher and the consistency planner N = 1 and 2 from the best student, ``--episodes`` episodes (on
+   ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``: the paper's Figure 2);
 5. behaviour cloning (TorchRL's ``BCLoss``, an MLP) on the same data for as many steps as the best teacher.
 
 Results are merged into ``benchmarks/results/scores.json`` as each (task, seed) finishes, with the command, the
@@ -16,7 +19,8 @@ the D4RL files: the paper's numbers are for reference only.
 
     nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
     python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
-    python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 --distill-steps 500
+    python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 \
+        --distill-steps 500 --distill-eval-every 0                      # a short run, one student chunk
 """
 from __future__ import annotations
 
@@ -61,20 +65,60 @@ def step_of(checkpoint: Path) -> int:
     return int(load_checkpoint(checkpoint, require=("training",))["training"]["step"]) if checkpoint.is_file() else 0
 
 
-def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path) -> list[dict]:
+def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path,
+             seed: int = 0) -> list[dict]:
+    """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached."""
     out = out_dir / "results.json"
     if not out.is_file():
-        points = (["eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
-                   f"eval.dd_steps=[{','.join(map(str, dd_steps))}]"] if cp_steps
-                  else ["planner=dd", f"planner.num_steps={dd_steps[0]}"])
-        run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}", *points,
-             f"eval.episodes={episodes}",
-             f"eval.num_envs={min(episodes, 20)}", f"num_threads={args.threads}", "logger=csv",
-             "logger.progress=false", "eval.draw_plans=false"], log)
+        run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
+             "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
+             f"eval.dd_steps=[{','.join(map(str, dd_steps))}]", f"eval.episodes={episodes}", f"eval.seeds=[{seed}]",
+             f"eval.num_envs={min(episodes, 20)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
+             f"num_threads={args.threads}", "logger=csv", "logger.progress=false", "eval.draw_plans=false"], log)
     return json.loads(out.read_text())["results"]
 
 
-def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episodes: int, out: Path) -> dict:
+def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, total: int, curve_file: Path,
+                    score, log: Path) -> list[dict]:
+    """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
+    each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept) -> dict``.
+
+    Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
+    ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
+    """
+    curve = load_json(curve_file, [])
+    for target in range(every, total + 1, every):
+        kept = checkpoint.with_name(f"step{target}.pt")
+        point = next((c for c in curve if c["step"] == target), None)
+        if not kept.is_file():
+            done = step_of(checkpoint)
+            if done > target:
+                raise RuntimeError(f"{checkpoint} ({name}) is at step {done}, past the chunk boundary {target} with "
+                                   f"no {kept.name}: rerun with the chunk size that wrote it, or a new --work-dir")
+            start = time.perf_counter()
+            if done < target:
+                run([*cmd, f"train.steps={target}", f"checkpoint.resume={str(checkpoint.is_file()).lower()}"], log)
+            shutil.copyfile(checkpoint, kept)
+            point = {"step": target, "train_wall_s": time.perf_counter() - start if done < target else None}
+            curve = [c for c in curve if c["step"] != target] + [point]
+        elif point is None:
+            point = {"step": target, "train_wall_s": None}
+            curve.append(point)
+        if "normalized_score_mean" not in point:
+            point.update(score(kept, target))
+        curve.sort(key=lambda c: c["step"])
+        write_json(curve_file, curve)
+    return [c for c in curve if c["step"] <= total and c["step"] % every == 0]
+
+
+def _score(results: list[dict], seed: int) -> dict:
+    r = results[0]
+    return {"normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
+            "episodes": r["episodes"], "eval_seed": seed}
+
+
+def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episodes: int, out: Path,
+                      max_episode_steps: int | None = None) -> dict:
     import numpy as np
     import torch
     from torchrl.envs.transforms import Compose
@@ -95,7 +139,7 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
     obs_dim, action_dim = data.steps["observation"].shape[-1], data.steps["action"].shape[-1]
     policy = train_bc(data.transitions(batch_size=256, normalizer=normalizer,
                                        generator=torch.Generator().manual_seed(seed)),
-                      normalizer, obs_dim, action_dim, steps=steps)
+                      normalizer, obs_dim, action_dim, steps=steps, progress=sys.stderr.isatty())
 
     class _Shim:  # what make_eval_env asks of a policy: the state size and the transforms it needs
         def __init__(self, dim):
@@ -104,8 +148,8 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
         def make_env_transforms(self):
             return Compose()
 
-    env = utils.make_eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20))
-    max_steps = int(evaluate_example._registered_max_steps(ds))
+    env = utils.make_eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20), max_episode_steps=max_episode_steps)
+    max_steps = int(max_episode_steps or evaluate_example._registered_max_steps(ds))
     returns, start, threads = [], time.perf_counter(), torch.get_num_threads()
     env.set_seed(seed)
     while len(returns) < episodes:
@@ -136,55 +180,47 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     data = [f"env={task}", f"env.datasets_root={root}"]
     common = [f"seed={seed}", f"num_threads={args.threads}", "logger=csv", "logger.progress=false"]
 
-    # 2. the teacher, chunk by chunk, each chunk's checkpoint scored (score against training time)
+    # 2. the teacher, chunk by chunk, each chunk scored with DD N = 20 (score against training time)
     teacher = work / "teacher" / "checkpoint.pt"
-    curve_file = work / "curve.json"
-    curve = load_json(curve_file, [])
-    for target in range(args.eval_every, args.teacher_steps + 1, args.eval_every):
-        kept = work / "teacher" / f"step{target}.pt"
-        if not kept.is_file():
-            start = time.perf_counter()
-            run([sys.executable, "examples/train_teacher.py", *data, *common, f"run_dir={work / 'teacher'}",
-                 f"train.steps={target}", f"checkpoint.resume={str(teacher.is_file()).lower()}"], log)
-            shutil.copyfile(teacher, kept)
-            curve = [c for c in curve if c["step"] != target]
-            curve.append({"step": target, "train_wall_s": time.perf_counter() - start})
-        point = next(c for c in curve if c["step"] == target) if any(c["step"] == target for c in curve) else None
-        if point is None:
-            point = {"step": target, "train_wall_s": None}
-            curve.append(point)
-        if "normalized_score_mean" not in point:
-            res = evaluate(kept, work / f"curve_step{target}", args, None, [20], args.curve_episodes, log)[0]
-            point.update(normalized_score_mean=res["normalized_score_mean"],
-                         normalized_score_std=res["normalized_score_std"], episodes=res["episodes"])
-        curve.sort(key=lambda c: c["step"])
-        curve_file.write_text(json.dumps(curve, indent=1))
+    curve = train_in_chunks(
+        "teacher", [sys.executable, "examples/train_teacher.py", *data, *common, f"run_dir={teacher.parent}",
+                    *args.teacher_args],
+        teacher, args.eval_every, args.teacher_steps, work / "curve.json",
+        lambda kept, k: _score(evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log,
+                                        args.curve_seed), args.curve_seed), log)
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
 
-    # 3. the student, from the best teacher checkpoint
+    # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
     student = work / "distill" / "checkpoint.pt"
-    if step_of(student) < args.distill_steps:
-        run([sys.executable, "examples/distill.py", f"teacher_checkpoint={best_ckpt}", *common,
-             f"run_dir={work / 'distill'}", f"train.steps={args.distill_steps}",
-             f"checkpoint.resume={str(student.is_file()).lower()}"], log)
+    distill_curve = train_in_chunks(
+        "student", [sys.executable, "examples/distill.py", f"teacher_checkpoint={best_ckpt}", *common,
+                    f"run_dir={student.parent}", *args.distill_args],
+        student, args.distill_eval_every or args.distill_steps, args.distill_steps, work / "distill_curve.json",
+        lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [], args.curve_episodes,
+                                        log, args.curve_seed), args.curve_seed), log)
+    best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
 
-    # 4. both planners (every N of Figure 2 on --figure-task), 5. behaviour cloning
+    # 4. both planners on the evaluation seed (every N of Figure 2 on --figure-task), 5. behaviour cloning
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    results = evaluate(student, work / "eval", args, cp_steps, dd_steps, args.episodes, log)
-    bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json")
+    results = evaluate(best_ckpt, work / f"eval_dd_step{best['step']}", args, [], dd_steps, args.episodes, log)
+    results += evaluate(work / "distill" / f"step{best_student['step']}.pt",
+                        work / f"eval_cp_step{best_student['step']}", args, cp_steps, [], args.episodes, log)
+    bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json",
+                           args.max_episode_steps)
     entries = [{
         "task": task, "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]], "steps": r["num_steps"],
         "normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
         "episodes": r["episodes"], "seeds": [seed], "ms_per_action": r["ms_per_action_median"],
         "return_mean": r["return_mean"], "guidance_scale": r["guidance_scale"],
-        "teacher_steps": best["step"], "distill_steps": args.distill_steps,
+        "teacher_steps": best["step"], "distill_steps": best_student["step"] if r["method"] == "cp" else None,
     } for r in results]
     entries.append({"task": task, "planner": "behaviour_cloning", "steps": None, **{k: bc[k] for k in (
         "normalized_score_mean", "normalized_score_std", "episodes", "return_mean")}, "seeds": [seed],
         "ms_per_action": None, "teacher_steps": best["step"]})
     for e in entries:
         e["score_vs_teacher_steps"] = curve
+        e["score_vs_distill_steps"] = distill_curve
     return entries
 
 
@@ -264,13 +300,19 @@ def main(argv=None):
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds (default: per task)")
     parser.add_argument("--teacher-steps", type=int, default=9000)
     parser.add_argument("--eval-every", type=int, default=3000)
-    parser.add_argument("--distill-steps", type=int, default=2000)
+    parser.add_argument("--distill-steps", type=int, default=6000)
+    parser.add_argument("--distill-eval-every", type=int, default=2000, help="student chunk (0: one chunk)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5)
+    parser.add_argument("--curve-seed", type=int, default=1000,
+                        help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="episode cap (default: the env's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--figure-task", default="hopper-medium-expert", help="task evaluated over every N (Figure 2)")
     parser.add_argument("--figure-cp-steps", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--figure-dd-steps", nargs="+", type=int, default=[1, 2, 5, 10, 20])
+    parser.add_argument("--teacher-args", nargs="*", default=[], help="extra hydra overrides of train_teacher.py")
+    parser.add_argument("--distill-args", nargs="*", default=[], help="extra hydra overrides of distill.py")
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument("--datasets-root", default=os.environ.get("MINARI_DATASETS_PATH",

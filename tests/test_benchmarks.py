@@ -51,6 +51,7 @@ def _payload():
             entries.append({"task": "hopper-medium-expert", "planner": planner, "steps": steps, "seeds": [seed],
                             "normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),
                             "episodes": 20, "ms_per_action": ms, "teacher_steps": 9000,
+                            "distill_steps": 6000 if planner == "consistency" else None,
                             "score_vs_teacher_steps": [{"step": 3000, "normalized_score_mean": 30.0,
                                                         "normalized_score_std": 4.0, "episodes": 5},
                                                        {"step": 6000, "normalized_score_mean": 45.0,
@@ -71,7 +72,7 @@ def test_report_pools_seeds_exactly():
     text = report.table(payload)
     row = next(line for line in text.splitlines() if line.startswith("| hopper-medium-expert"))
     cp2, dd20 = (np.mean([a.mean() for a in episodes[k]]) for k in (("consistency", 2), ("decision_diffuser", 20)))
-    assert f"{cp2 - dd20:+.1f}" in row and "| 0,1 | 9000 |" in row and "111.8 / 107.5 / 52.5" in row
+    assert f"{cp2 - dd20:+.1f}" in row and "| 0,1 | 9000 / 6000 |" in row and "111.8 / 107.5 / 52.5" in row
     assert "D4RL-style" in text
 
 
@@ -96,3 +97,36 @@ def test_score_against_steps_plot(tmp_path):
     assert not (tmp_path / "none.png").exists()
     scores.plot_teacher_curves(payload, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 0
+
+
+def test_scores_pipeline_tiny_and_resumes(tmp_path):
+    """Every stage of benchmarks/scores.py on a tiny PointMaze run; a second run redoes nothing."""
+    out, work = tmp_path / "scores.json", tmp_path / "work"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "scores.py"), "--tasks", "pointmaze-umaze", "--seeds", "0",
+           "--data-steps", "3000", "--teacher-steps", "4", "--eval-every", "2", "--distill-steps", "4",
+           "--distill-eval-every", "2", "--episodes", "2", "--curve-episodes", "1", "--max-episode-steps", "5",
+           "--threads", "1", "--figure-task", "pointmaze-umaze", "--figure-cp-steps", "1", "2",
+           "--figure-dd-steps", "2", "--datasets-root", str(tmp_path / "datasets"), "--work-dir", str(work),
+           "--out", str(out), "--teacher-args", "replay_buffer.batch_size=8", "network.dim=8",
+           "--distill-args", "replay_buffer.batch_size=8"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
+    got = {(e["planner"], e["steps"]) for e in result["entries"]}
+    assert got == {("decision_diffuser", 2), ("consistency", 1), ("consistency", 2), ("behaviour_cloning", None)}
+    for e in result["entries"]:
+        assert {"task", "planner", "steps", "normalized_score_mean", "normalized_score_std", "episodes", "seeds",
+                "ms_per_action", "command"} <= set(e)
+        assert e["episodes"] == 2 and e["seeds"] == [0]
+        assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
+        assert [c["step"] for c in e["score_vs_distill_steps"]] == [2, 4]
+        assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"])
+    run_dir = work / "pointmaze-umaze" / "seed0"
+    assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
+    assert (out.with_name("scores_vs_steps.png")).is_file() and (out.with_name("scores_vs_teacher_steps.png")).is_file()
+    log = (run_dir / "log.txt").read_text()
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
+    assert (run_dir / "log.txt").read_text() == log  # resumed: no stage ran again
+    again = json.loads(out.read_text())["entries"]
+    assert [(e["planner"], e["steps"], e["normalized_score_mean"]) for e in again] == [
+        (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]]
