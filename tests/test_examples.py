@@ -286,3 +286,17 @@ class TestQuickstart:
         # a second run skips the finished stages
         again = run_example("quickstart.py", overrides, timeout=300)
         assert "teacher" not in again.stdout.split("stage times (s):")[1].split("\n")[0]
+
+
+def test_consistency_check_script(teacher_checkpoint, student_checkpoint, tmp_path):
+    """benchmarks/consistency_check.py: every curve ends at exactly 0 (f(x, eps) = x, and x_eps is the ODE end)."""
+    out = tmp_path / "cc.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "consistency_check.py"), "--teacher",
+                    str(teacher_checkpoint), "--students", str(student_checkpoint), "--num-scales", "6", "--batch", "4",
+                    "--out", str(out)], check=True, capture_output=True, timeout=300)
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "seeds", "times", "independent_plans_mse"} <= set(result)
+    assert len(result["consistency_mse"]) == 2
+    for errors in result["consistency_mse"].values():
+        assert len(errors) == 6 and errors[-1] == 0.0 and all(e >= 0 for e in errors)
+    assert result["independent_plans_mse"] > 0 and out.with_suffix(".png").is_file()
