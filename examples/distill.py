@@ -65,7 +65,8 @@ def train(cfg: DictConfig) -> str:
     loss_module = GuidedConsistencyDistillationLoss(
         student, teacher, history_length=model["history_length"], num_scales=loss_cfg.num_scales,
         guidance_scale_min=loss_cfg.guidance_scale_min, guidance_scale_max=loss_cfg.guidance_scale_max,
-        solver=loss_cfg.solver, distance=loss_cfg.distance, goal_conditioned=goal_conditioned,
+        solver=loss_cfg.solver, distance=loss_cfg.distance, weighting=loss_cfg.weighting,
+        goal_conditioned=goal_conditioned,
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
     optimizer, scheduler = utils.make_optimizer(cfg.optim, loss_module.parameters())

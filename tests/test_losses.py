@@ -238,8 +238,24 @@ class TestGuidedConsistencyDistillationLoss:
         out = loss(windows(5, nested=True))
         assert out["loss_consistency"].shape == (5,) and bool((out["loss_consistency"] >= 0).all())
 
+    def test_inverse_step_weighting_divides_by_the_step(self):
+        teacher, student = teacher_and_student()
+        td = windows(6)
+        out = {}
+        for weighting in ("uniform", "inverse_step"):
+            loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10,
+                                                     weighting=weighting, reduction="none")
+            torch.manual_seed(3)
+            out[weighting] = loss(td)["loss_consistency"]
+        torch.manual_seed(3)
+        n = torch.randint(0, 9, (6,))  # the loss's first draw: the grid index of each sample
+        step = loss.sigmas[n + 1] - loss.sigmas[n]
+        torch.testing.assert_close(out["inverse_step"], out["uniform"] / step.float())
+
     def test_bad_arguments(self):
         teacher, student = teacher_and_student()
+        with pytest.raises(ValueError, match="weighting"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, weighting="snr")
         with pytest.raises(ValueError, match="solver"):
             GuidedConsistencyDistillationLoss(student, teacher, history_length=C, solver="rk4")
         with pytest.raises(ValueError, match="guidance_scale_min"):

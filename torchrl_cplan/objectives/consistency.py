@@ -33,6 +33,8 @@ class GuidedConsistencyDistillationLoss(LossModule):
         solver: ``"heun"`` or ``"euler"``, the teacher ODE step.
         distance: ``"l2"`` (squared L2, the paper's) or ``"pseudo_huber"`` (Song & Dhariwal 2023).
         huber_c: the pseudo-Huber constant, on the per-element RMS scale.
+        weighting: ``"uniform"`` (lambda = 1, the paper's and Song et al. 2023's CD) or ``"inverse_step"``
+            (lambda(t_n) = 1 / (t_{n+1} - t_n), Song & Dhariwal 2023), the per-sample loss weight.
         goal_conditioned: the last row is known too (see :class:`~torchrl_cplan.objectives.EDMLoss`).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
 
@@ -63,6 +65,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         solver: str = "heun",
         distance: str = "l2",
         huber_c: float = 0.00054,
+        weighting: str = "uniform",
         goal_conditioned: bool = False,
         reduction: str = "mean",
     ):
@@ -71,6 +74,8 @@ class GuidedConsistencyDistillationLoss(LossModule):
             raise ValueError(f"solver must be 'heun' or 'euler', found {solver!r}.")
         if distance not in ("l2", "pseudo_huber"):
             raise ValueError(f"distance must be 'l2' or 'pseudo_huber', found {distance!r}.")
+        if weighting not in ("uniform", "inverse_step"):
+            raise ValueError(f"weighting must be 'uniform' or 'inverse_step', found {weighting!r}.")
         if not guidance_scale_min <= guidance_scale_max:
             raise ValueError(f"Need guidance_scale_min <= guidance_scale_max, found {guidance_scale_min}, "
                              f"{guidance_scale_max}.")
@@ -82,6 +87,7 @@ class GuidedConsistencyDistillationLoss(LossModule):
         self.num_scales = int(num_scales)
         self.guidance_scale_min, self.guidance_scale_max = float(guidance_scale_min), float(guidance_scale_max)
         self.solver, self.distance, self.huber_c = solver, distance, float(huber_c)
+        self.weighting = weighting
         self.goal_conditioned = bool(goal_conditioned)
         self.reduction = reduction
         self.register_buffer("sigmas", karras_sigmas(num_scales, teacher.sigma_min, teacher.sigma_max))
@@ -137,6 +143,8 @@ class GuidedConsistencyDistillationLoss(LossModule):
             loss = mse
         else:
             loss = (mse + self.huber_c**2).sqrt() - self.huber_c
+        if self.weighting == "inverse_step":
+            loss = loss / (t_next - t_n)
         check_finite("loss_consistency", loss.detach())
         return TensorDict(
             {
