@@ -332,14 +332,16 @@ def main(argv=None):
         payload = load_json(out, None) or header("cpu", entries=[], note=(
             "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
             "cpu preset, trained on this machine"))
-        payload.update({k: v for k, v in header("cpu").items() if k in ("command", "date", "machine", "versions")})
+        now = header("cpu")
+        payload.update({k: v for k, v in now.items() if k in ("command", "date", "machine", "versions")})
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
         for e in entries:  # each task's own command: tasks may come from different invocations and sessions
-            e["command"] = header("cpu")["command"]
+            e["command"] = now["command"]
         payload["entries"].extend(entries)
         payload["settings"] = {k: getattr(args, k) for k in (
-            "teacher_steps", "eval_every", "distill_steps", "episodes", "curve_episodes", "data_steps",
-            "figure_task", "figure_cp_steps", "figure_dd_steps")}
+            "teacher_steps", "eval_every", "distill_steps", "distill_eval_every", "episodes", "curve_episodes",
+            "curve_seed", "max_episode_steps", "data_steps", "teacher_args", "distill_args", "figure_task",
+            "figure_cp_steps", "figure_dd_steps")}
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
         write_json(out, payload)
         plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))

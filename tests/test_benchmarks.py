@@ -112,6 +112,8 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
+    assert result["settings"]["distill_eval_every"] == 2 and result["settings"]["curve_seed"] == 1000
+    assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
     assert got == {("decision_diffuser", 2), ("consistency", 1), ("consistency", 2), ("behaviour_cloning", None)}
     for e in result["entries"]:
