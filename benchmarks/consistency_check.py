@@ -4,9 +4,10 @@ A consistency model maps every point ``x_t`` of a probability-flow ODE trajector
 script integrates the teacher's guided ODE (EDM Heun on the distillation grid ``t_N = T > ... > t_1 = eps``, with
 the history rows inpainted, as in the distillation loss) from ``--batch`` noises, conditioned on histories drawn from
 the checkpoint's dataset, and reports, for each grid time ``t_k``, the mean squared error (normalised states, plan
-rows only) between ``f(x_{t_k}, t_k)`` and the trajectory's end, for each student checkpoint and for the student's
-initialisation (the teacher's denoiser in the consistency parametrisation). The scale to read it against: the same
-error between the ends of two trajectories from different noises (two independent plans for the same history).
+rows only; and the next-state row alone, the one the inverse dynamics reads) between ``f(x_{t_k}, t_k)`` and the
+trajectory's end, for each student checkpoint and for the student's initialisation (the teacher's denoiser in the
+consistency parametrisation). The scale to read it against: the same error between the ends of two trajectories
+from different noises (two independent plans for the same history).
 
     python benchmarks/consistency_check.py --teacher runs/.../teacher/step9000.pt \\
         --students runs/.../distill/step2000.pt runs/.../distill/step4000.pt
@@ -58,6 +59,7 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--teacher", required=True, help="a teacher checkpoint (train_teacher.py)")
     parser.add_argument("--students", nargs="*", default=[], help="student checkpoints (distill.py)")
+    parser.add_argument("--labels", nargs="*", default=None, help="one name per student (default: from the path)")
     parser.add_argument("--num-scales", type=int, default=40, help="the distillation grid's N")
     parser.add_argument("--guidance-scale", type=float, default=1.0)
     parser.add_argument("--target-return", type=float, default=1.0)
@@ -66,6 +68,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "consistency_check.json"))
     args = parser.parse_args(argv)
+    if args.labels is not None and len(args.labels) != len(args.students):
+        raise ValueError(f"--labels: {len(args.labels)} names for {len(args.students)} students.")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -100,16 +104,25 @@ def main(argv=None) -> dict:
     independent = float(((other - trajectory[-1])[:, plan_rows] ** 2).mean())
 
     students = {"initialisation (teacher denoiser)": ConsistencyPrecond.from_teacher(teacher).eval()}
-    for path in args.students:
+    for k, path in enumerate(args.students):
         s_ckpt = load_checkpoint(path, require=("model", "student", "training"))
         student = build_student(s_ckpt["model"])
         load_state(student, s_ckpt["student"], "student", path)
-        students[f"{Path(path).parent.name}/{Path(path).stem} (step {s_ckpt['training']['step']})"] = student.eval()
+        name = args.labels[k] if args.labels else f"{path} (step {s_ckpt['training']['step']})"
+        if name in students:
+            raise ValueError(f"--labels: {name!r} names two students.")
+        students[name] = student.eval()
     curves = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, plan_rows)
               for name, s in students.items()}
+    # the row the inverse dynamics reads: a_C = h(s_C, s_{C+1})
+    next_state = slice(C + 1, C + 2)
+    next_state_curves = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, next_state)
+                         for name, s in students.items()}
     result = header("cpu", seeds=[args.seed], teacher=str(args.teacher), students=list(args.students),
                     settings={k: getattr(args, k) for k in ("num_scales", "guidance_scale", "target_return", "batch")},
-                    times=sigmas.tolist(), independent_plans_mse=independent, consistency_mse=curves)
+                    times=sigmas.tolist(), independent_plans_mse=independent, consistency_mse=curves,
+                    independent_plans_next_state_mse=float(((other - trajectory[-1])[:, next_state] ** 2).mean()),
+                    next_state_consistency_mse=next_state_curves)
     out = Path(args.out)
     write_json(out, result)
     plot(result, out.with_suffix(".png"))

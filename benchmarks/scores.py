@@ -6,8 +6,9 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 2. the teacher with the cpu preset, in chunks of ``--eval-every`` steps up to ``--teacher-steps``; each chunk's
    checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes`` episodes on ``--curve-seed``):
    the score against training steps and wall time;
-3. the student distilled from the best teacher checkpoint, in chunks of ``--distill-eval-every`` up to
-   ``--distill-steps``, each chunk scored the same way with the consistency planner at N = 2;
+3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
+   default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
+   the consistency planner at N = 2;
 4. the evaluation on seed 0 (not the seed that picked the checkpoints): Decision Diffuser N = 20 from the best
    teacher and the consistency planner N = 1 and 2 from the best student, ``--episodes`` episodes (on
    ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``: the paper's Figure 2);
@@ -195,7 +196,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     student = work / "distill" / "checkpoint.pt"
     distill_curve = train_in_chunks(
         "student", [sys.executable, "examples/distill.py", f"teacher_checkpoint={best_ckpt}", *common,
-                    f"run_dir={student.parent}", *args.distill_args],
+                    f"run_dir={student.parent}", f"loss.distance={args.distill_distance}", *args.distill_args],
         student, args.distill_eval_every or args.distill_steps, args.distill_steps, work / "distill_curve.json",
         lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [], args.curve_episodes,
                                         log, args.curve_seed), args.curve_seed), log)
@@ -312,6 +313,9 @@ def main(argv=None):
     parser.add_argument("--figure-cp-steps", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--figure-dd-steps", nargs="+", type=int, default=[1, 2, 5, 10, 20])
     parser.add_argument("--teacher-args", nargs="*", default=[], help="extra hydra overrides of train_teacher.py")
+    parser.add_argument("--distill-distance", default="pseudo_huber", choices=["l2", "pseudo_huber"],
+                        help="the distillation distance d (pseudo-Huber scored above the paper's squared L2 on "
+                             "hopper-medium-expert: benchmarks/results/distillation_variants.json)")
     parser.add_argument("--distill-args", nargs="*", default=[], help="extra hydra overrides of distill.py")
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
@@ -335,13 +339,14 @@ def main(argv=None):
         now = header("cpu")
         payload.update({k: v for k, v in now.items() if k in ("command", "date", "machine", "versions")})
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
-        for e in entries:  # each task's own command: tasks may come from different invocations and sessions
-            e["command"] = now["command"]
-        payload["entries"].extend(entries)
-        payload["settings"] = {k: getattr(args, k) for k in (
+        settings = {k: getattr(args, k) for k in (
             "teacher_steps", "eval_every", "distill_steps", "distill_eval_every", "episodes", "curve_episodes",
-            "curve_seed", "max_episode_steps", "data_steps", "teacher_args", "distill_args", "figure_task",
-            "figure_cp_steps", "figure_dd_steps")}
+            "curve_seed", "max_episode_steps", "data_steps", "teacher_args", "distill_distance", "distill_args",
+            "figure_task", "figure_cp_steps", "figure_dd_steps")}
+        for e in entries:  # each task's own command and settings: tasks may come from different invocations
+            e["command"], e["settings"] = now["command"], settings
+        payload["entries"].extend(entries)
+        payload["settings"] = settings  # the latest invocation's; each entry keeps its own
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
         write_json(out, payload)
         plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))

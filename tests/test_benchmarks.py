@@ -114,6 +114,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
     assert result["settings"]["distill_eval_every"] == 2 and result["settings"]["curve_seed"] == 1000
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
+    assert result["settings"]["distill_distance"] == "pseudo_huber"
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
     assert got == {("decision_diffuser", 2), ("consistency", 1), ("consistency", 2), ("behaviour_cloning", None)}
     for e in result["entries"]:
@@ -123,10 +124,12 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [2, 4]
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"])
+        assert e["settings"] == result["settings"]
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
     assert (out.with_name("scores_vs_steps.png")).is_file() and (out.with_name("scores_vs_teacher_steps.png")).is_file()
     log = (run_dir / "log.txt").read_text()
+    assert "examples/distill.py" in log and "loss.distance=pseudo_huber" in log
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     assert (run_dir / "log.txt").read_text() == log  # resumed: no stage ran again
     again = json.loads(out.read_text())["entries"]

@@ -292,11 +292,19 @@ def test_consistency_check_script(teacher_checkpoint, student_checkpoint, tmp_pa
     """benchmarks/consistency_check.py: every curve ends at exactly 0 (f(x, eps) = x, and x_eps is the ODE end)."""
     out = tmp_path / "cc.json"
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "consistency_check.py"), "--teacher",
-                    str(teacher_checkpoint), "--students", str(student_checkpoint), "--num-scales", "6", "--batch", "4",
-                    "--out", str(out)], check=True, capture_output=True, timeout=300)
+                    str(teacher_checkpoint), "--students", str(student_checkpoint), "--labels", "tiny student",
+                    "--num-scales", "6", "--batch", "4", "--out", str(out)], check=True, capture_output=True,
+                   timeout=300)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "times", "independent_plans_mse"} <= set(result)
-    assert len(result["consistency_mse"]) == 2
-    for errors in result["consistency_mse"].values():
-        assert len(errors) == 6 and errors[-1] == 0.0 and all(e >= 0 for e in errors)
-    assert result["independent_plans_mse"] > 0 and out.with_suffix(".png").is_file()
+    assert set(result["consistency_mse"]) == set(result["next_state_consistency_mse"]) == {
+        "initialisation (teacher denoiser)", "tiny student"}
+    for curves in (result["consistency_mse"], result["next_state_consistency_mse"]):
+        for errors in curves.values():
+            assert len(errors) == 6 and errors[-1] == 0.0 and all(e >= 0 for e in errors)
+    assert result["independent_plans_mse"] > 0 and result["independent_plans_next_state_mse"] > 0
+    assert out.with_suffix(".png").is_file()
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "consistency_check.py"), "--teacher",
+                          str(teacher_checkpoint), "--students", str(student_checkpoint), "--labels", "a", "b",
+                          "--out", str(tmp_path / "bad.json")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--labels: 2 names for 1 students" in bad.stderr
