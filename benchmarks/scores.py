@@ -8,7 +8,7 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
    the score against training steps and wall time;
 3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
    default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
-   the consistency planner at N = 2;
+   the consistency planner at N = 2 on ``--student-curve-episodes`` episodes;
 4. the evaluation on seed 0 (not the seed that picked the checkpoints): Decision Diffuser N = 20 from the best
    teacher and the consistency planner N = 1 and 2 from the best student, ``--episodes`` episodes (on
    ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``: the paper's Figure 2);
@@ -70,6 +70,8 @@ def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes
              seed: int = 0) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached."""
     out = out_dir / "results.json"
+    if out.is_file() and any(r["episodes"] != episodes for r in json.loads(out.read_text())["results"]):
+        out.unlink()  # cached with another episode count: evaluate again
     if not out.is_file():
         run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
              "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
@@ -80,9 +82,10 @@ def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes
 
 
 def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, total: int, curve_file: Path,
-                    score, log: Path) -> list[dict]:
+                    score, episodes: int, log: Path) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
-    each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept) -> dict``.
+    each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
+    ``episodes`` episodes (a point scored on another count is scored again).
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
@@ -105,7 +108,7 @@ def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, tot
         elif point is None:
             point = {"step": target, "train_wall_s": None}
             curve.append(point)
-        if "normalized_score_mean" not in point:
+        if point.get("episodes") != episodes:
             point.update(score(kept, target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
@@ -188,7 +191,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
                     *args.teacher_args],
         teacher, args.eval_every, args.teacher_steps, work / "curve.json",
         lambda kept, k: _score(evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log,
-                                        args.curve_seed), args.curve_seed), log)
+                                        args.curve_seed), args.curve_seed), args.curve_episodes, log)
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
 
@@ -198,8 +201,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         "student", [sys.executable, "examples/distill.py", f"teacher_checkpoint={best_ckpt}", *common,
                     f"run_dir={student.parent}", f"loss.distance={args.distill_distance}", *args.distill_args],
         student, args.distill_eval_every or args.distill_steps, args.distill_steps, work / "distill_curve.json",
-        lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [], args.curve_episodes,
-                                        log, args.curve_seed), args.curve_seed), log)
+        lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [],
+                                        args.student_curve_episodes, log, args.curve_seed), args.curve_seed),
+        args.student_curve_episodes, log)
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
 
     # 4. both planners on the evaluation seed (every N of Figure 2 on --figure-task), 5. behaviour cloning
@@ -304,7 +308,9 @@ def main(argv=None):
     parser.add_argument("--distill-steps", type=int, default=6000)
     parser.add_argument("--distill-eval-every", type=int, default=2000, help="student chunk (0: one chunk)")
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--curve-episodes", type=int, default=5)
+    parser.add_argument("--curve-episodes", type=int, default=5, help="episodes per teacher chunk score (DD N=20)")
+    parser.add_argument("--student-curve-episodes", type=int, default=20,
+                        help="episodes per student chunk score (CP N=2 is cheap: 5 episodes picked at random)")
     parser.add_argument("--curve-seed", type=int, default=1000,
                         help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="episode cap (default: the env's)")
@@ -341,8 +347,8 @@ def main(argv=None):
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
         settings = {k: getattr(args, k) for k in (
             "teacher_steps", "eval_every", "distill_steps", "distill_eval_every", "episodes", "curve_episodes",
-            "curve_seed", "max_episode_steps", "data_steps", "teacher_args", "distill_distance", "distill_args",
-            "figure_task", "figure_cp_steps", "figure_dd_steps")}
+            "student_curve_episodes", "curve_seed", "max_episode_steps", "data_steps", "teacher_args",
+            "distill_distance", "distill_args", "figure_task", "figure_cp_steps", "figure_dd_steps")}
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
             e["command"], e["settings"] = now["command"], settings
         payload["entries"].extend(entries)

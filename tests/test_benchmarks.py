@@ -105,6 +105,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     cmd = [sys.executable, str(ROOT / "benchmarks" / "scores.py"), "--tasks", "pointmaze-umaze", "--seeds", "0",
            "--data-steps", "3000", "--teacher-steps", "4", "--eval-every", "2", "--distill-steps", "4",
            "--distill-eval-every", "2", "--episodes", "2", "--curve-episodes", "1", "--max-episode-steps", "5",
+           "--student-curve-episodes", "2",
            "--threads", "1", "--figure-task", "pointmaze-umaze", "--figure-cp-steps", "1", "2",
            "--figure-dd-steps", "2", "--datasets-root", str(tmp_path / "datasets"), "--work-dir", str(work),
            "--out", str(out), "--teacher-args", "replay_buffer.batch_size=8", "network.dim=8",
@@ -123,7 +124,8 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["episodes"] == 2 and e["seeds"] == [0]
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [2, 4]
-        assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"])
+        assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
+        assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2, 2]
         assert e["settings"] == result["settings"]
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
