@@ -310,7 +310,7 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5, help="episodes per teacher chunk score (DD N=20)")
     parser.add_argument("--student-curve-episodes", type=int, default=20,
-                        help="episodes per student chunk score (CP N=2 is cheap: 5 episodes picked at random)")
+                        help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)")
     parser.add_argument("--curve-seed", type=int, default=1000,
                         help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="episode cap (default: the env's)")
