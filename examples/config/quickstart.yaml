@@ -18,6 +18,7 @@ teacher:
   - train.checkpoint_every=500
 distill:
   - replay_buffer.batch_size=128
+  - optim.lr=3.0e-4     # 800 steps: the larger rate learns more in a short run (the cpu preset's 1e-4 is for 4k+)
   - train.steps=800
   - train.checkpoint_every=500
 evaluate:
