@@ -133,21 +133,26 @@ def main(argv=None) -> dict:
 
 
 def plot(result: dict, path: Path) -> None:
+    """The per-t error of every student: over the plan, and over the next-state row alone."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.8))
-    for name, errors in result["consistency_mse"].items():
-        ax.plot(result["times"][:-1], errors[:-1], marker=".", label=name)
-    ax.axhline(result["independent_plans_mse"], color="gray", ls="--", label="two independent teacher plans")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("t on the distillation grid")
-    ax.set_ylabel("MSE of f(x_t, t) to the ODE end")
-    ax.set_title("consistency with the teacher's guided ODE")
-    ax.legend(fontsize=7)
+    panels = [("consistency_mse", "independent_plans_mse", "the plan")]
+    if "next_state_consistency_mse" in result:
+        panels.append(("next_state_consistency_mse", "independent_plans_next_state_mse", "the next state"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 3.8), squeeze=False)
+    for ax, (key, reference, what) in zip(axes[0], panels):
+        for name, errors in result[key].items():
+            ax.plot(result["times"][:-1], errors[:-1], marker=".", label=name)
+        ax.axhline(result[reference], color="gray", ls="--", label="two independent teacher plans")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("t on the distillation grid")
+        ax.set_ylabel("MSE of f(x_t, t) to the ODE end")
+        ax.set_title(f"consistency with the teacher's guided ODE: {what}")
+    axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
