@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import sys
 import tempfile
 from datetime import datetime, timezone
@@ -47,7 +48,7 @@ def versions() -> dict:
 
 def header(device: str = "cpu", **extra) -> dict:
     return {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),  # quoted: pastes back as run
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": machine_info(device),
         "versions": versions(),
