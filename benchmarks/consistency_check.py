@@ -43,15 +43,22 @@ def teacher_trajectory(teacher, known, sigmas, noise, return_to_go, w):
     return trajectory
 
 
+def row_mse(x, y, rows: dict[str, slice]) -> dict[str, float]:
+    """``mean ||x - y||^2`` over each named set of rows of ``[B, L, D]`` plans."""
+    return {key: float(((x - y)[:, r] ** 2).mean()) for key, r in rows.items()}
+
+
 @torch.no_grad()
-def consistency_errors(student, trajectory, sigmas, return_to_go, w, plan_rows: slice) -> list[float]:
-    """``mean ||f(x_{t_k}, t_k) - x_{t_1}||^2`` over the plan rows, for every grid time ``t_k``."""
+def consistency_errors(student, trajectory, sigmas, return_to_go, w, rows: dict[str, slice]) -> dict[str, list[float]]:
+    """``mean ||f(x_{t_k}, t_k) - x_{t_1}||^2`` over each named set of rows, for every grid time ``t_k`` (one
+    student call per time)."""
     end = trajectory[-1]
     batch = end.shape[0]
-    errors = []
+    errors = {key: [] for key in rows}
     for x, t in zip(trajectory, sigmas):
         out = student(x, t.expand(batch), return_to_go=return_to_go, guidance_scale=w)
-        errors.append(float(((out - end)[:, plan_rows] ** 2).mean()))
+        for key, e in row_mse(out, end, rows).items():
+            errors[key].append(e)
     return errors
 
 
@@ -100,8 +107,9 @@ def main(argv=None) -> dict:
     trajectory = teacher_trajectory(teacher, known, sigmas, noise, return_to_go, w)
     other = teacher_trajectory(teacher, known, sigmas, torch.randn(batch, length, dim, generator=generator),
                                return_to_go, w)[-1]
-    plan_rows = slice(C + 1, length)
-    independent = float(((other - trajectory[-1])[:, plan_rows] ** 2).mean())
+    # the plan, and the row the inverse dynamics reads: a_C = h(s_C, s_{C+1})
+    rows = {"plan": slice(C + 1, length), "next_state": slice(C + 1, C + 2)}
+    independent = row_mse(other, trajectory[-1], rows)
 
     students = {"initialisation (teacher denoiser)": ConsistencyPrecond.from_teacher(teacher).eval()}
     for k, path in enumerate(args.students):
@@ -112,23 +120,19 @@ def main(argv=None) -> dict:
         if name in students:
             raise ValueError(f"--labels: {name!r} names two students.")
         students[name] = student.eval()
-    curves = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, plan_rows)
-              for name, s in students.items()}
-    # the row the inverse dynamics reads: a_C = h(s_C, s_{C+1})
-    next_state = slice(C + 1, C + 2)
-    next_state_curves = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, next_state)
-                         for name, s in students.items()}
+    errors = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, rows) for name, s in students.items()}
+    curves = {name: e["plan"] for name, e in errors.items()}
     result = header("cpu", seeds=[args.seed], teacher=str(args.teacher), students=list(args.students),
                     settings={k: getattr(args, k) for k in ("num_scales", "guidance_scale", "target_return", "batch")},
-                    times=sigmas.tolist(), independent_plans_mse=independent, consistency_mse=curves,
-                    independent_plans_next_state_mse=float(((other - trajectory[-1])[:, next_state] ** 2).mean()),
-                    next_state_consistency_mse=next_state_curves)
+                    times=sigmas.tolist(), independent_plans_mse=independent["plan"], consistency_mse=curves,
+                    independent_plans_next_state_mse=independent["next_state"],
+                    next_state_consistency_mse={name: e["next_state"] for name, e in errors.items()})
     out = Path(args.out)
     write_json(out, result)
     plot(result, out.with_suffix(".png"))
     for name, errors in curves.items():
         print(f"{name:50s} t=T: {errors[0]:.4f}  t~1: {errors[min(range(len(sigmas)), key=lambda k: abs(sigmas[k] - 1))]:.4f}"
-              f"  (independent plans: {independent:.4f})")
+              f"  (independent plans: {independent['plan']:.4f})")
     return result
 
 

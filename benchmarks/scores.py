@@ -68,16 +68,17 @@ def step_of(checkpoint: Path) -> int:
 
 def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path,
              seed: int = 0) -> list[dict]:
-    """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached."""
+    """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached
+    (a cached file with another episode count is evaluated again)."""
     out = out_dir / "results.json"
-    if out.is_file() and any(r["episodes"] != episodes for r in json.loads(out.read_text())["results"]):
-        out.unlink()  # cached with another episode count: evaluate again
-    if not out.is_file():
-        run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
-             "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
-             f"eval.dd_steps=[{','.join(map(str, dd_steps))}]", f"eval.episodes={episodes}", f"eval.seeds=[{seed}]",
-             f"eval.num_envs={min(episodes, 20)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
-             f"num_threads={args.threads}", "logger=csv", "logger.progress=false", "eval.draw_plans=false"], log)
+    cached = load_json(out, {}).get("results")
+    if cached and all(r["episodes"] == episodes for r in cached):
+        return cached
+    run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
+         "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
+         f"eval.dd_steps=[{','.join(map(str, dd_steps))}]", f"eval.episodes={episodes}", f"eval.seeds=[{seed}]",
+         f"eval.num_envs={min(episodes, 20)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
+         f"num_threads={args.threads}", "logger=csv", "logger.progress=false", "eval.draw_plans=false"], log)
     return json.loads(out.read_text())["results"]
 
 
