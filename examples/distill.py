@@ -85,7 +85,7 @@ def train(cfg: DictConfig) -> str:
         student.model.compile()
         teacher.model.compile()
     loss_fn = DistributedDataParallel(loss_module, forward_sync_buffers=False) if ctx.enabled else loss_module
-    logger = utils.make_logger(cfg, ctx, logger_state)
+    logger = utils.make_logger(cfg, ctx, logger_state, resume_step=step if resume is not None else None)
     generators = {"replay_buffer": generator}
 
     def payload() -> dict:

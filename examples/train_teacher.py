@@ -84,7 +84,7 @@ def train(cfg: DictConfig) -> str:
         teacher.model.compile()
         inverse_dynamics.compile()
     model_fn = DistributedDataParallel(objective, forward_sync_buffers=False) if ctx.enabled else objective
-    logger = utils.make_logger(cfg, ctx, logger_state)
+    logger = utils.make_logger(cfg, ctx, logger_state, resume_step=step if resume is not None else None)
     generators = {"replay_buffer": generator}
 
     def payload() -> dict:

@@ -196,13 +196,17 @@ def grad_norm_clip(params, max_norm: float | None) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------------------------- logging
-def make_logger(cfg: DictConfig, ctx: DistributedContext, state_dict: Mapping | None = None):
-    """The TorchRL logger of rank 0 (others log nothing), with the full resolved config."""
+def make_logger(cfg: DictConfig, ctx: DistributedContext, state_dict: Mapping | None = None,
+                resume_step: int | None = None):
+    """The TorchRL logger of rank 0 (others log nothing), with the full resolved config.
+
+    ``resume_step``: the step a run resumes from; csv rows the interrupted run logged after it are dropped.
+    """
     if not ctx.is_main or cfg.logger.backend in (None, "", "none"):
         return None
     lg = cfg.logger
     return _make_logger(lg.backend, lg.log_dir, lg.exp_name, project=lg.project, mode=lg.mode,
-                        config=resolved_config(cfg), state_dict=state_dict)
+                        config=resolved_config(cfg), state_dict=state_dict, resume_step=resume_step)
 
 
 def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:

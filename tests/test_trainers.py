@@ -124,6 +124,18 @@ class TestLoggers:
         assert text.strip() == "3,0.25"
         assert "lr" in (tmp_path / "unit" / "texts" / "hparams0.txt").read_text()
 
+    def test_csv_resume_drops_rows_after_the_checkpoint(self, tmp_path):
+        first = make_logger("csv", str(tmp_path), "unit")
+        for step in (10, 20, 30):  # the checkpoint was at 20; step 30 was logged, then the run was killed
+            first.log_scalar("train/loss", step / 100, step=step)
+        first.log_scalar("lr", 1.0, step=10)
+        resumed = make_logger("csv", str(tmp_path), "unit", resume_step=20)
+        resumed.log_scalar("train/loss", 0.35, step=30)
+        rows = (tmp_path / "unit" / "scalars" / "train" / "loss.csv").read_text().split()
+        assert rows == ["10,0.1", "20,0.2", "30,0.35"]
+        assert (tmp_path / "unit" / "scalars" / "lr.csv").read_text().split() == ["10,1.0"]
+        assert not list((tmp_path / "unit").rglob("*.tmp"))
+
     def test_unknown_backend(self, tmp_path):
         with pytest.raises(ValueError, match="backend"):
             make_logger("mlflowz", str(tmp_path), "x")

@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["make_logger", "wandb_mode"]
+__all__ = ["make_logger", "truncate_csv_scalars", "wandb_mode"]
 
 _WANDB_HOST = "api.wandb.ai"
 
@@ -75,6 +75,7 @@ def make_logger(
     mode: str = "auto",
     config: Mapping[str, Any] | None = None,
     state_dict: Mapping[str, Any] | None = None,
+    resume_step: int | None = None,
     init_timeout: float = 10.0,
 ) -> Logger | None:
     """A TorchRL logger, with the resolved configuration logged as hyperparameters.
@@ -87,6 +88,8 @@ def make_logger(
         mode: wandb's mode, see :func:`wandb_mode`.
         config: the resolved configuration (plain containers).
         state_dict: a logger ``state_dict()`` saved in a checkpoint: continue the same run (same wandb run id).
+        resume_step: the step of the checkpoint a run resumes from. csv rows logged after it (by the run that was
+            interrupted; the resumed run logs those steps again) are dropped, so every step appears once.
         init_timeout: the bound given to ``WANDB_INIT_TIMEOUT`` (seconds).
 
     Returns:
@@ -117,7 +120,37 @@ def make_logger(
         except ImportError as err:
             raise ImportError("logger=tensorboard needs the tensorboard package (pip install tensorboard).") from err
     os.makedirs(log_dir, exist_ok=True)
+    if backend == "csv" and resume_step is not None:
+        truncate_csv_scalars(os.path.join(log_dir, exp_name), resume_step)
     logger = get_logger(backend, logger_name=log_dir, experiment_name=exp_name, state_dict=state_dict, **kwargs)
     if config is not None and backend != "wandb":
         logger.log_hparams(dict(config))
     return logger
+
+
+def truncate_csv_scalars(experiment_dir: str, step: int) -> int:
+    """Drop the rows logged after ``step`` from every ``scalars/**.csv`` of a TorchRL ``CSVLogger`` experiment.
+
+    Each file is rewritten to a temporary file and renamed over the original, so an interruption leaves it whole.
+
+    Returns:
+        The number of rows dropped.
+    """
+    root = os.path.join(experiment_dir, "scalars")
+    dropped = 0
+    for folder, _, names in os.walk(root):
+        for name in names:
+            if not name.endswith(".csv"):
+                continue
+            path = os.path.join(folder, name)
+            with open(path) as f:
+                rows = f.readlines()
+            kept = [row for row in rows if not row.strip() or float(row.split(",", 1)[0]) <= step]
+            if len(kept) == len(rows):
+                continue
+            dropped += len(rows) - len(kept)
+            tmp = f"{path}.tmp"
+            with open(tmp, "w") as f:
+                f.writelines(kept)
+            os.replace(tmp, path)
+    return dropped
