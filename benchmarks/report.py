@@ -47,11 +47,11 @@ def cell(entries: list[dict], planner: str, steps) -> list[dict]:
 
 
 def table(payload: dict) -> str:
-    """The markdown table: one row per task, ours then the paper's, and CP N=2 minus DD N=20."""
+    """The markdown table: one row per task, ours then the paper's, and CP N=2 minus DD N=20 and minus BC."""
     entries = payload["entries"]
     tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
     tasks += sorted({e["task"] for e in entries} - set(tasks))
-    head = ["task", "seeds", "teacher / student steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "ms/action DD20 / CP2",
+    head = ["task", "seeds", "teacher / student steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "CP2 − BC", "ms/action DD20 / CP2",
             "paper DD / CP / BC"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for task in tasks:
@@ -69,15 +69,16 @@ def table(payload: dict) -> str:
             mean, std, n = pooled(found)
             means[(planner, steps)] = mean
             values.append(f"{mean:.1f} ± {std:.1f}")
-        gap = ("–" if not {("consistency", 2), ("decision_diffuser", 20)} <= set(means)
-               else f"{means[('consistency', 2)] - means[('decision_diffuser', 20)]:+.1f}")
+        gaps = ["–" if not {("consistency", 2), other} <= set(means)
+                else f"{means[('consistency', 2)] - means[other]:+.1f}"
+                for other in (("decision_diffuser", 20), ("behaviour_cloning", None))]
         ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})
         ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))
         steps = f"{','.join(map(str, teacher)) or '–'} / {','.join(map(str, student)) or '–'}"
         lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps,
-                                        *values, gap, ms, ref]) + " |")
+                                        *values, *gaps, ms, ref]) + " |")
     episodes = sorted({e["episodes"] for e in entries})
     lines.append("")
     lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), cpu preset, "

@@ -82,8 +82,9 @@ def test_report_pools_seeds_exactly():
         assert std == pytest.approx(np.concatenate(arrays).std())
     text = report.table(payload)
     row = next(line for line in text.splitlines() if line.startswith("| hopper-medium-expert"))
-    cp2, dd20 = (np.mean([a.mean() for a in episodes[k]]) for k in (("consistency", 2), ("decision_diffuser", 20)))
-    assert f"{cp2 - dd20:+.1f}" in row and "| 0,1 | 9000 / 6000 |" in row and "111.8 / 107.5 / 52.5" in row
+    cp2, dd20, bc = (np.mean([a.mean() for a in episodes[k]])
+                     for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None)))
+    assert f"| {cp2 - dd20:+.1f} | {cp2 - bc:+.1f} |" in row and "| 0,1 | 9000 / 6000 |" in row and "111.8 / 107.5 / 52.5" in row
     assert "D4RL-style" in text
 
 
