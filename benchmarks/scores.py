@@ -272,32 +272,43 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_teacher_curves(payload: dict, path: Path) -> None:
-    """Decision Diffuser N = 20 score of each kept teacher checkpoint against training steps, per task and seed."""
+def plot_training_curves(payload: dict, path: Path) -> None:
+    """Score against training steps, per task and seed: the teacher's DD N = 20 and the student's CP N = 2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = {}
+    panels = (("score_vs_teacher_steps", "teacher training steps", "teacher: Decision Diffuser N = 20"),
+              ("score_vs_distill_steps", "distillation steps", "student: consistency planner N = 2"))
+    curves = {key: {} for key, _, _ in panels}
     for e in payload["entries"]:
-        if e.get("score_vs_teacher_steps"):
-            curves[(e["task"], tuple(e["seeds"]))] = e["score_vs_teacher_steps"]
-    if not curves:
+        for key in curves:
+            if e.get(key):
+                curves[key][(e["task"], tuple(e["seeds"]))] = e[key]
+    if not any(curves.values()):
         return
-    fig, ax = plt.subplots(figsize=(6, 3.8))
-    for (task, seeds), curve in sorted(curves.items()):
-        points = [c for c in curve if "normalized_score_mean" in c]
-        ax.errorbar([c["step"] for c in points], [c["normalized_score_mean"] for c in points],
-                    yerr=[c["normalized_score_std"] for c in points], marker="o", capsize=3,
-                    label=f"{task} seed {','.join(map(str, seeds))}")
-    ax.set_xlabel("teacher training steps (cpu preset, batch 256)")
-    ax.set_ylabel("normalised score, DD N = 20")
-    ax.set_title("score against training steps (D4RL-style data)")
-    ax.legend(fontsize=7)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, (key, xlabel, title) in zip(axes, panels):
+        for (task, seeds), curve in sorted(curves[key].items()):
+            points = [c for c in curve if "normalized_score_mean" in c]
+            ax.errorbar([c["step"] for c in points], [c["normalized_score_mean"] for c in points],
+                        yerr=[c["normalized_score_std"] for c in points], marker="o", capsize=3,
+                        label=f"{task} seed {','.join(map(str, seeds))}")
+        ax.set_xlabel(f"{xlabel} (cpu preset, batch 256)")
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("normalised score (separate evaluation seed)")
+    fig.suptitle("score against training steps, D4RL-style data", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_all(payload: dict, out: Path, figure_task: str) -> None:
+    """Every figure of the results file ``out``, beside it."""
+    plot_score_vs_steps(payload, figure_task, out.with_name("scores_vs_steps.png"))
+    plot_training_curves(payload, out.with_name("scores_vs_training_steps.png"))
 
 
 def main(argv=None):
@@ -330,8 +341,14 @@ def main(argv=None):
                                                                   str(Path.home() / ".minari" / "datasets")))
     parser.add_argument("--work-dir", default=str(ROOT / "runs" / "scores"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
+    parser.add_argument("--replot", action="store_true", help="only redraw the figures from the results file")
     args = parser.parse_args(argv)
     out = Path(args.out)
+    if args.replot:
+        if not out.is_file():
+            raise FileNotFoundError(f"--replot: {out} does not exist; run benchmarks/scores.py first")
+        plot_all(load_json(out, None), out, args.figure_task)
+        return
 
     def seeds_of(task: str) -> list[int]:
         return args.seeds if args.seeds is not None else TASKS[task]
@@ -356,8 +373,7 @@ def main(argv=None):
         payload["settings"] = settings  # the latest invocation's; each entry keeps its own
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
         write_json(out, payload)
-        plot_score_vs_steps(payload, args.figure_task, out.with_name("scores_vs_steps.png"))
-        plot_teacher_curves(payload, out.with_name("scores_vs_teacher_steps.png"))
+        plot_all(payload, out, args.figure_task)
         print(f"{task} seed {seed}: " + ", ".join(
             f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
 

@@ -107,8 +107,16 @@ def test_score_against_steps_plot(tmp_path):
     assert (tmp_path / "fig.png").stat().st_size > 0
     scores.plot_score_vs_steps(payload, "walker2d-medium-expert", tmp_path / "none.png")  # no entries: no figure
     assert not (tmp_path / "none.png").exists()
-    scores.plot_teacher_curves(payload, tmp_path / "curves.png")
+    scores.plot_training_curves(payload, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 0
+    out = tmp_path / "results" / "scores.json"
+    with pytest.raises(FileNotFoundError, match="scores.json"):
+        scores.main(["--replot", "--out", str(out)])
+    out.parent.mkdir()
+    out.write_text(json.dumps(payload))
+    scores.main(["--replot", "--out", str(out)])  # redraws, trains nothing
+    assert {p.name for p in out.parent.iterdir()} == {"scores.json", "scores_vs_steps.png",
+                                                      "scores_vs_training_steps.png"}
 
 
 def test_scores_pipeline_tiny_and_resumes(tmp_path):
@@ -141,7 +149,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["settings"] == result["settings"]
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
-    assert (out.with_name("scores_vs_steps.png")).is_file() and (out.with_name("scores_vs_teacher_steps.png")).is_file()
+    assert (out.with_name("scores_vs_steps.png")).is_file() and (out.with_name("scores_vs_training_steps.png")).is_file()
     log = (run_dir / "log.txt").read_text()
     assert "examples/distill.py" in log and "loss.distance=pseudo_huber" in log
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
