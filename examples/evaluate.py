@@ -15,7 +15,6 @@ Examples:
 """
 from __future__ import annotations
 
-import json
 import math
 import statistics
 import time
@@ -31,6 +30,7 @@ import utils
 from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import normalized_score
+from torchrl_cplan.provenance import results_header, write_json
 
 
 class TimedPolicy:
@@ -242,6 +242,7 @@ def run(cfg: DictConfig) -> dict:
                     files[name] = str(out.with_name(f"{out.stem}_{name}.png"))
                     draw_maze_plans(r, checkpoint["dataset"], Path(files[name]))
     summary = {
+        **results_header(ctx.device),
         "checkpoint": str(cfg.checkpoint),
         "task": task,
         "dataset": checkpoint["dataset"]["id"],
@@ -250,7 +251,7 @@ def run(cfg: DictConfig) -> dict:
         "files": files,
         "results": [{k: v for k, v in r.items() if not k.startswith("_")} for r in results],
     }
-    out.write_text(json.dumps(summary, indent=2))
+    write_json(out, summary)
     ctx.close()
     return summary
 

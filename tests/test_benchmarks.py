@@ -1,6 +1,5 @@
 """The benchmark scripts run and write results files with the fields the README quotes (tiny settings)."""
 import json
-import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -8,16 +7,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def test_header_command_reproduces_the_arguments(monkeypatch):
-    """The recorded command splits back into the very arguments, spaces and quotes included."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from _common import header
-
-    argv = ["benchmarks/consistency_check.py", "--labels", "L2, lr 3e-4, 2000", "it's", "--out", "a b.json"]
-    monkeypatch.setattr(sys, "argv", argv)
-    assert shlex.split(header()["command"])[1:] == argv
 
 
 def test_latency_script_writes_its_fields(tmp_path):

@@ -122,6 +122,8 @@ class TestEvaluate:
                                            "eval.compare=true", "eval.cp_steps=[1,2]", "eval.dd_steps=[2]",
                                            "eval.episodes=2", "eval.num_envs=2", "eval.max_episode_steps=6"])
         summary = json.loads((tmp_path / "results.json").read_text())
+        assert {"command", "date", "machine", "versions"} <= set(summary) and "evaluate.py" in summary["command"]
+        assert summary["versions"]["torchrl_cplan"] and summary["machine"]["device"] == "cpu"
         rows = {(r["method"], r["num_steps"]): r for r in summary["results"]}
         assert set(rows) == {("cp", 1), ("cp", 2), ("dd", 2)}
         for r in rows.values():

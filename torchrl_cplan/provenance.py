@@ -1,0 +1,84 @@
+"""What a results file records beside its numbers: the command, the machine, the versions, the date.
+
+Shared by ``examples/evaluate.py`` and the ``benchmarks/`` scripts, so that every results file can be traced back to
+the command that wrote it. Files are written atomically (a temporary file in the same folder, then a rename).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import sys
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["machine_info", "versions", "results_header", "write_json"]
+
+
+def machine_info(device: str | torch.device = "cpu") -> dict:
+    """Platform, CPU model and count, torch's thread count, the device (and the GPU's name on CUDA)."""
+    device = str(device)
+    info = {
+        "platform": platform.platform(),
+        "processor": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "device": device,
+    }
+    if device.startswith("cuda") and torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def versions() -> dict:
+    """Versions of python, torch, torchrl, tensordict and this package."""
+    import tensordict
+    import torchrl
+
+    import torchrl_cplan
+
+    return {"python": sys.version.split()[0], "torch": torch.__version__, "torchrl": torchrl.__version__,
+            "tensordict": tensordict.__version__, "torchrl_cplan": torchrl_cplan.__version__}
+
+
+def results_header(device: str | torch.device = "cpu", **extra: Any) -> dict:
+    """``command`` (shell-quoted: it pastes back as run), ``date`` (UTC), ``machine``, ``versions``, then ``extra``."""
+    return {
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(device),
+        "versions": versions(),
+        **extra,
+    }
+
+
+def write_json(path: str | os.PathLike, payload: Any) -> Path:
+    """Write ``payload`` as JSON atomically: a reader (or a crash) never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=1)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
