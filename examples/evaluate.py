@@ -244,6 +244,7 @@ def run(cfg: DictConfig) -> dict:
     summary = {
         **results_header(ctx.device),
         "checkpoint": str(cfg.checkpoint),
+        "checkpoint_training": {k: checkpoint.get("training", {}).get(k) for k in ("stage", "step")},
         "task": task,
         "dataset": checkpoint["dataset"]["id"],
         "note": "Scores on locally generated D4RL-style data; not published D4RL numbers.",

@@ -146,3 +146,39 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     again = json.loads(out.read_text())["entries"]
     assert [(e["planner"], e["steps"], e["normalized_score_mean"]) for e in again] == [
         (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]]
+
+
+def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
+    from torchrl_cplan.checkpoint import save_checkpoint
+
+    variants = _load("variants")
+
+    def student(name, step, distance, lr):
+        path = tmp_path / f"{name}.pt"
+        save_checkpoint(path, {"config": {"loss": {"distance": distance, "weighting": "uniform", "num_scales": 40},
+                                          "optim": {"lr": lr}, "teacher_checkpoint": str(tmp_path / "t.pt")},
+                               "training": {"stage": "distill", "step": step}})
+        return path
+
+    def results(name, checkpoint, step, seeds=(0,), method="cp"):
+        path = tmp_path / f"{name}.json"
+        rows = [{"method": method, "num_steps": n, "normalized_score_mean": 40.0 + n, "normalized_score_std": 5.0,
+                 "episodes": 20, "seeds": list(seeds)} for n in (1, 2)]
+        path.write_text(json.dumps({"checkpoint": str(checkpoint), "results": rows,
+                                    "checkpoint_training": {"stage": "distill", "step": step}}))
+        return path
+
+    a, b = student("a", 2000, "l2", 3e-4), student("b", 4000, "pseudo_huber", 1e-4)
+    out = tmp_path / "variants.json"
+    payload = variants.main(["--variant", "L2", str(results("ra", a, 2000)), str(a),
+                             "--variant", "pseudo-Huber", str(results("rb", b, 4000)), str(b),
+                             "--teacher-eval", str(results("dd", a, 2000, method="dd")), "--out", str(out)])
+    assert json.loads(out.read_text()) == payload and {"command", "machine", "versions"} <= set(payload)
+    got = {(e["variant"], e["steps"]): (e["distance"], e["lr"], e["distill_steps"]) for e in payload["entries"]}
+    assert got[("L2", 2)] == ("l2", 3e-4, 2000) and got[("pseudo-Huber", 1)] == ("pseudo_huber", 1e-4, 4000)
+    assert [r["planner"] for r in payload["teacher_reference"]] == ["decision_diffuser"] * 2
+    with pytest.raises(ValueError, match="step 4000.*step 2000"):  # the results scored another checkpoint
+        variants.collect([("moved", str(results("rc", b, 2000)), str(b))], None)
+    with pytest.raises(ValueError, match="same episodes"):
+        variants.collect([("L2", str(results("ra", a, 2000)), str(a)),
+                          ("other seed", str(results("rd", b, 4000, seeds=(1,))), str(b))], None)
