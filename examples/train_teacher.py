@@ -19,6 +19,8 @@ Examples:
 """
 from __future__ import annotations
 
+import gc
+
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -135,6 +137,8 @@ def train(cfg: DictConfig) -> str:
             if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
                 utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
     bar.close()
+    del model_fn  # DDP's reducer holds the process group: free it before finish() destroys the group
+    gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)
     return utils.finish(cfg, payload(), objective, ctx, interrupted=stop.requested, step=step)
 
 
