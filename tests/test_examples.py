@@ -200,24 +200,38 @@ class TestBadInput:
         assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
-def test_ddp_two_processes_keep_identical_weights(datasets, tmp_path):
+def _torchrun(script, overrides, timeout=180):
     env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
     # --standalone: torchrun picks a free local port (a fixed one can be held by another run's leftovers)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(EXAMPLES / "train_teacher.py"), *data_overrides(datasets), *TINY_NET, *COMMON, "logger=none",
-           f"run_dir={tmp_path}", "train.steps=3"]
+           str(EXAMPLES / script), *overrides]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
-        _, stderr = proc.communicate(timeout=180)
+        _, stderr = proc.communicate(timeout=timeout)  # a hang at exit (a process group freed late) fails here
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)  # no worker is left behind
         raise
     assert proc.returncode == 0, stderr[-3000:]
-    replicas = json.loads((tmp_path / "replicas.json").read_text())
+
+
+def _assert_identical_replicas(run_dir):
+    replicas = json.loads((run_dir / "replicas.json").read_text())
     assert replicas["world_size"] == 2
     assert replicas["fingerprints"][0] == replicas["fingerprints"][1]
-    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["training"]["world_size"] == 2
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["training"]["world_size"] == 2
+
+
+def test_ddp_two_processes_keep_identical_weights(datasets, tmp_path):
+    _torchrun("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none",
+                                   f"run_dir={tmp_path}", "train.steps=3"])
+    _assert_identical_replicas(tmp_path)
+
+
+def test_ddp_distillation_keeps_identical_students(teacher_checkpoint, tmp_path):
+    _torchrun("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, "logger=none", f"run_dir={tmp_path}",
+                             "train.steps=3", "replay_buffer.batch_size=8", "loss.num_scales=8"])
+    _assert_identical_replicas(tmp_path)
 
 
 def test_ctrl_c_leaves_a_whole_checkpoint(datasets, tmp_path):
