@@ -129,7 +129,8 @@ class TestLoggers:
         for step in (10, 20, 30):  # the checkpoint was at 20; step 30 was logged, then the run was killed
             first.log_scalar("train/loss", step / 100, step=step)
         first.log_scalar("lr", 1.0, step=10)
-        resumed = make_logger("csv", str(tmp_path), "unit", resume_step=20)
+        moved = tmp_path / "elsewhere"  # a copied checkpoint resumes the run its logger state names
+        resumed = make_logger("csv", str(moved), "other", state_dict=first.state_dict(), resume_step=20)
         resumed.log_scalar("train/loss", 0.35, step=30)
         rows = (tmp_path / "unit" / "scalars" / "train" / "loss.csv").read_text().split()
         assert rows == ["10,0.1", "20,0.2", "30,0.35"]

@@ -120,9 +120,9 @@ def make_logger(
         except ImportError as err:
             raise ImportError("logger=tensorboard needs the tensorboard package (pip install tensorboard).") from err
     os.makedirs(log_dir, exist_ok=True)
-    if backend == "csv" and resume_step is not None:
-        truncate_csv_scalars(os.path.join(log_dir, exp_name), resume_step)
     logger = get_logger(backend, logger_name=log_dir, experiment_name=exp_name, state_dict=state_dict, **kwargs)
+    if backend == "csv" and resume_step is not None:  # where it writes: a state_dict's run may live elsewhere
+        truncate_csv_scalars(logger.experiment.log_dir, resume_step)
     if config is not None and backend != "wandb":
         logger.log_hparams(dict(config))
     return logger
