@@ -10,12 +10,13 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from torchrl_cplan._io import atomic_write
 
 __all__ = ["machine_info", "versions", "results_header", "write_json"]
 
@@ -69,16 +70,4 @@ def results_header(device: str | torch.device = "cpu", **extra: Any) -> dict:
 
 def write_json(path: str | os.PathLike, payload: Any) -> Path:
     """Write ``payload`` as JSON atomically: a reader (or a crash) never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: (json.dump(payload, f, indent=1), f.write("\n")))

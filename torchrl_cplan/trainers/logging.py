@@ -14,6 +14,8 @@ from typing import Any, Mapping
 
 from torchrl.record.loggers import Logger, get_logger
 
+from torchrl_cplan._io import atomic_write
+
 __all__ = ["make_logger", "truncate_csv_scalars", "wandb_mode"]
 
 _WANDB_HOST = "api.wandb.ai"
@@ -131,7 +133,7 @@ def make_logger(
 def truncate_csv_scalars(experiment_dir: str, step: int) -> int:
     """Drop the rows logged after ``step`` from every ``scalars/**.csv`` of a TorchRL ``CSVLogger`` experiment.
 
-    Each file is rewritten to a temporary file and renamed over the original, so an interruption leaves it whole.
+    Each file is rewritten atomically (:func:`~torchrl_cplan._io.atomic_write`): an interruption leaves it whole.
 
     Returns:
         The number of rows dropped.
@@ -149,8 +151,5 @@ def truncate_csv_scalars(experiment_dir: str, step: int) -> int:
             if len(kept) == len(rows):
                 continue
             dropped += len(rows) - len(kept)
-            tmp = f"{path}.tmp"
-            with open(tmp, "w") as f:
-                f.writelines(kept)
-            os.replace(tmp, path)
+            atomic_write(path, lambda f: f.writelines(kept))
     return dropped
