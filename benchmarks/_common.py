@@ -5,6 +5,6 @@ benchmarks' name for :func:`~torchrl_cplan.provenance.results_header`.
 """
 from __future__ import annotations
 
-from torchrl_cplan.provenance import machine_info, results_header as header, versions, write_json
+from torchrl_cplan.provenance import results_header as header, write_json
 
-__all__ = ["header", "machine_info", "versions", "write_json"]
+__all__ = ["header", "write_json"]

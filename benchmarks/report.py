@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
+
+from torchrl_cplan._io import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- scores-table:start -->", "<!-- scores-table:end -->"
@@ -94,10 +94,7 @@ def rewrite_readme(readme: Path, text: str) -> None:
     if START not in body or END not in body or body.index(START) > body.index(END):
         raise ValueError(f"{readme} has no {START} ... {END} block to rewrite")
     new = body[: body.index(START) + len(START)] + "\n" + text + "\n" + body[body.index(END):]
-    fd, tmp = tempfile.mkstemp(dir=readme.parent, prefix=f".{readme.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(new)
-    os.replace(tmp, readme)
+    atomic_write(readme, lambda f: f.write(new))
 
 
 def main(argv=None) -> str:
