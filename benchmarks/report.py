@@ -4,7 +4,7 @@
     python benchmarks/report.py --readme README.md   # rewrite the block between the scores-table markers
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
-episodes of all seeds pooled. The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for
+episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for
 reference only: ours are measured on D4RL-style data generated here on Gymnasium v5 and PointMaze.
 """
 from __future__ import annotations
@@ -46,6 +46,28 @@ def cell(entries: list[dict], planner: str, steps) -> list[dict]:
     return [e for e in entries if e["planner"] == planner and (steps is None or e["steps"] == steps)]
 
 
+def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
+    """One line per task trained on several seeds: CP N=2 minus DD N=20 seed by seed, then over the seeds."""
+    lines = []
+    for task in tasks:
+        rows = [e for e in entries if e["task"] == task]
+        gaps = {}
+        for seed in sorted({s for e in rows for s in e["seeds"]}):
+            cp, dd = (cell([e for e in rows if e["seeds"] == [seed]], *key)
+                      for key in (("consistency", 2), ("decision_diffuser", 20)))
+            if cp and dd:
+                gaps[seed] = pooled(cp)[0] - pooled(dd)[0]
+        if len(gaps) < 2:
+            continue
+        values = list(gaps.values())
+        mean = sum(values) / len(values)
+        std = math.sqrt(sum((g - mean) ** 2 for g in values) / (len(values) - 1))
+        per_seed = ", ".join(f"seed {s} {g:+.1f}" for s, g in gaps.items())
+        lines.append(f"\n{task}, CP2 − DD20 per training seed: {per_seed}; over the {len(values)} seeds "
+                     f"{mean:+.1f} ± {std:.1f} (sample std)")
+    return lines
+
+
 def table(payload: dict) -> str:
     """The markdown table: one row per task, ours then the paper's, and CP N=2 minus DD N=20 and minus BC."""
     entries = payload["entries"]
@@ -80,6 +102,7 @@ def table(payload: dict) -> str:
         lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps,
                                         *values, *gaps, ms, ref]) + " |")
     episodes = sorted({e["episodes"] for e in entries})
+    lines.extend(seed_gaps(entries, tasks))
     lines.append("")
     lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), cpu preset, "
                  f"{'/'.join(map(str, episodes))} evaluation episodes per seed, date {payload.get('date', '?')}; "

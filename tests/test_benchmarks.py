@@ -75,6 +75,9 @@ def test_report_pools_seeds_exactly():
                      for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None)))
     assert f"| {cp2 - dd20:+.1f} | {cp2 - bc:+.1f} |" in row and "| 0,1 | 9000 / 6000 |" in row and "111.8 / 107.5 / 52.5" in row
     assert "D4RL-style" in text
+    gaps = [np.mean(episodes[("consistency", 2)][s]) - np.mean(episodes[("decision_diffuser", 20)][s]) for s in (0, 1)]
+    assert (f"hopper-medium-expert, CP2 − DD20 per training seed: seed 0 {gaps[0]:+.1f}, seed 1 {gaps[1]:+.1f}; "
+            f"over the 2 seeds {np.mean(gaps):+.1f} ± {np.std(gaps, ddof=1):.1f}") in text
 
 
 def test_report_rewrites_only_its_block(tmp_path):
