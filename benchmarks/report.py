@@ -4,8 +4,9 @@
     python benchmarks/report.py --readme README.md   # rewrite the block between the scores-table markers
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
-episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for
-reference only: ours are measured on D4RL-style data generated here on Gymnasium v5 and PointMaze.
+episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The
+paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference only: ours are measured on
+D4RL-style data generated here on Gymnasium v5 and PointMaze.
 """
 from __future__ import annotations
 
