@@ -241,7 +241,7 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     entries = [e for e in payload["entries"] if e["task"] == task and e["steps"] is not None]
     if not entries:
         return
-    fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 4.4))
     names = {"decision_diffuser": "Decision Diffuser (Heun + CFG: 2N - 1 guided forwards)",
              "consistency": "consistency planner (N forwards)"}
     for planner, marker in (("decision_diffuser", "s"), ("consistency", "o")):
@@ -266,8 +266,8 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     ax_score.set_title(f"{task} (D4RL-style data), seeds {seeds}")
     ax_time.set_ylabel("ms per action (batch of environments)")
     ax_time.set_yscale("log")
-    ax_score.legend(fontsize=8)
-    fig.tight_layout()
+    fig.legend(*ax_score.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
