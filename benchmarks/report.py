@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 from pathlib import Path
 
 from torchrl_cplan._io import atomic_write
@@ -61,11 +62,9 @@ def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
         if len(gaps) < 2:
             continue
         values = list(gaps.values())
-        mean = sum(values) / len(values)
-        std = math.sqrt(sum((g - mean) ** 2 for g in values) / (len(values) - 1))
         per_seed = ", ".join(f"seed {s} {g:+.1f}" for s, g in gaps.items())
         lines.append(f"\n{task}, CP2 − DD20 per training seed: {per_seed}; over the {len(values)} seeds "
-                     f"{mean:+.1f} ± {std:.1f} (sample std)")
+                     f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)")
     return lines
 
 
