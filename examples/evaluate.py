@@ -59,10 +59,11 @@ def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
 def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: int, device) -> dict:
     """One (method, N) point over all seeds and episodes."""
     ev = cfg.eval
+    sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))} if method == "dd" else {}
     planner = TrajectoryPlanner.from_checkpoint(
         cfg.checkpoint, method=method, num_steps=int(num_steps), device=device,
         guidance_scale=float(cfg.planner.guidance_scale), target_return=float(cfg.planner.target_return),
-        return_plan=bool(ev.draw_plans),
+        return_plan=bool(ev.draw_plans), **sampler_options,
     )
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
     threads = torch.get_num_threads()
@@ -101,6 +102,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "guidance_scale": float(cfg.planner.guidance_scale),
         "target_return": float(cfg.planner.target_return),
         "network_calls_per_action": planner.network_calls,
+        **sampler_options,
         "episodes": int(len(returns)),
         "seeds": [int(s) for s in ev.seeds],
         "normalized_score_mean": float(scores.mean()),

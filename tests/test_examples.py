@@ -120,7 +120,8 @@ class TestEvaluate:
     def test_smoke_both_planners_json_and_plots(self, student_checkpoint, tmp_path):
         proc = run_example("evaluate.py", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *COMMON,
                                            "eval.compare=true", "eval.cp_steps=[1,2]", "eval.dd_steps=[2]",
-                                           "eval.episodes=2", "eval.num_envs=2", "eval.max_episode_steps=6"])
+                                           "eval.episodes=2", "eval.num_envs=2", "eval.max_episode_steps=6",
+                                           "planner=dd", "planner.S_churn=5"])
         summary = json.loads((tmp_path / "results.json").read_text())
         assert {"command", "date", "machine", "versions"} <= set(summary) and "evaluate.py" in summary["command"]
         assert summary["versions"]["torchrl_cplan"] and summary["machine"]["device"] == "cpu"
@@ -130,6 +131,7 @@ class TestEvaluate:
             assert r["episodes"] == 2 and len(r["returns"]) == 2 and r["ms_per_action_median"] > 0
             assert r["env_steps_per_second"] > 0
         assert rows[("dd", 2)]["network_calls_per_action"] == 3
+        assert rows[("dd", 2)]["S_churn"] == 5.0 and "S_churn" not in rows[("cp", 2)]
         for path in summary["files"].values():
             assert Path(path).stat().st_size > 1000
         assert "consistency (CP)" in proc.stdout and "Decision Diffuser (DD)" in proc.stdout

@@ -223,6 +223,18 @@ class TestTrajectoryPlanner:
         same = ("horizon", "history_length", "target_return", "guidance_scale", "in_keys", "out_keys", "goal_key")
         assert all(getattr(cp, k) == getattr(dd, k) for k in same)
 
+    def test_decision_diffuser_churn(self):
+        td = TensorDict({"observation_history": torch.randn(3, C + 1, OBS)}, [3])
+        act = lambda planner: planner(td.clone())["action"]
+        ode, churned = make_planner("dd", 5, seed=0), make_planner("dd", 5, seed=0, S_churn=10.0)
+        assert churned.network_calls == ode.network_calls == 9 and "S_churn=10.0" in repr(churned.sampler)
+        a = act(churned)
+        churned.set_seed(0)
+        assert torch.equal(a, act(churned))  # the churn noise comes from the planner's seeded generator
+        assert not torch.allclose(a, act(ode))
+        with pytest.raises(ValueError, match="S_churn"):
+            HeunPlanSampler(5, S_churn=-1.0)
+
     def test_open_loop(self):
         env = SerialEnv(2, hopper)
         planner = make_planner("cp", action_spec=env.action_spec, seed=0)

@@ -85,6 +85,19 @@ class TestHeunSampler:
         c = heun_sampler(gaussian_denoiser, x, sig, S_churn=5.0, generator=torch.Generator().manual_seed(2))
         assert torch.equal(a, b) and not torch.equal(a, c)
 
+    def test_churn_keeps_the_data_distribution_with_the_exact_denoiser(self):
+        # With the exact score, EDM's stochastic sampler still ends at N(0, SD^2); the churned samples are no longer
+        # the ODE's deterministic image of x_T (correlation < 1), but their variance is SD^2.
+        T, n = 80.0, 40_000
+        x_T = T * torch.randn(n, 1, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        sig = karras_sigmas(256).flip(0).double()  # churn's discretisation error needs many steps (16: +33%)
+        gen = torch.Generator().manual_seed(1)
+        out = heun_sampler(gaussian_denoiser, x_T, sig, S_churn=100.0, generator=gen).flatten()
+        ode = heun_sampler(gaussian_denoiser, x_T, sig).flatten()
+        assert abs(out.var().item() / SD**2 - 1) < 0.04  # 4 standard errors of a variance over 40k samples
+        assert abs(ode.var().item() / SD**2 - 1) < 0.04
+        assert torch.corrcoef(torch.stack([out, ode]))[0, 1] < 0.9
+
     @pytest.mark.parametrize("sigmas", [[1.0, 0.0], [1.0, -0.5], [1.0, 2.0], [], [float("nan")]])
     def test_bad_sigmas(self, sigmas):
         with pytest.raises(ValueError, match="sigmas"):

@@ -154,10 +154,12 @@ class TrajectoryPlanner(TensorDictModuleBase):
         normalizer: nn.Module,
         *,
         num_steps: int = 20,
+        S_churn: float = 0.0,
         **kwargs,
     ) -> "TrajectoryPlanner":
-        """The Decision Diffuser baseline: the EDM teacher, Heun with classifier-free guidance, ``num_steps`` levels."""
-        sampler = HeunPlanSampler(num_steps, sigma_min=teacher.sigma_min, sigma_max=teacher.sigma_max)
+        """The Decision Diffuser baseline: the EDM teacher, Heun with classifier-free guidance, ``num_steps`` levels
+        (``S_churn > 0``: EDM's stochastic sampler, see :class:`HeunPlanSampler`)."""
+        sampler = HeunPlanSampler(num_steps, sigma_min=teacher.sigma_min, sigma_max=teacher.sigma_max, S_churn=S_churn)
         return cls(teacher, sampler, inverse_dynamics, normalizer, **kwargs)
 
     @classmethod

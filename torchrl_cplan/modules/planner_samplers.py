@@ -21,14 +21,34 @@ class HeunPlanSampler:
         num_steps: N; ``N`` levels ``T = t_N > ... > t_1 = eps`` then Euler to 0: ``2N - 1`` guided evaluations
             (each one batched forward over the conditional and unconditional inputs).
         sigma_min, sigma_max, rho: the Karras grid (eq. 2).
+        S_churn: EDM's stochastic churn (its Algorithm 2; 0, the default, is the deterministic ODE sampler), drawn
+            from the planner's generator. Decision Diffuser itself samples stochastically (DDPM); the paper's
+            baseline and ours default to the ODE.
+        S_min, S_max, S_noise: the noise-level range where churn applies, and the scale of its noise.
     """
 
     kind = "dd"
 
-    def __init__(self, num_steps: int = 20, sigma_min: float = 0.002, sigma_max: float = 80.0, rho: float = 7.0):
+    def __init__(
+        self,
+        num_steps: int = 20,
+        sigma_min: float = 0.002,
+        sigma_max: float = 80.0,
+        rho: float = 7.0,
+        *,
+        S_churn: float = 0.0,
+        S_min: float = 0.0,
+        S_max: float = float("inf"),
+        S_noise: float = 1.0,
+    ):
         if int(num_steps) != num_steps or num_steps < 1:
             raise ValueError(f"num_steps must be a positive integer, found {num_steps}.")
+        if not (S_churn >= 0 and S_noise >= 0 and 0 <= S_min <= S_max):
+            raise ValueError(f"Need S_churn >= 0, S_noise >= 0 and 0 <= S_min <= S_max, found S_churn={S_churn}, "
+                             f"S_noise={S_noise}, S_min={S_min}, S_max={S_max}.")
         self.num_steps = int(num_steps)
+        self.churn = {"S_churn": float(S_churn), "S_min": float(S_min), "S_max": float(S_max),
+                      "S_noise": float(S_noise)}
         if num_steps == 1:
             self.sigmas = [float(sigma_max)]
         else:
@@ -40,10 +60,11 @@ class HeunPlanSampler:
         return 2 * self.num_steps - 1
 
     def __call__(self, denoiser: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
-        return heun_sampler(denoiser, self.sigmas[0] * noise, self.sigmas, **kwargs)
+        return heun_sampler(denoiser, self.sigmas[0] * noise, self.sigmas, **self.churn, **kwargs)
 
     def __repr__(self) -> str:
-        return f"HeunPlanSampler(num_steps={self.num_steps})"
+        churn = f", S_churn={self.churn['S_churn']}" if self.churn["S_churn"] > 0 else ""
+        return f"HeunPlanSampler(num_steps={self.num_steps}{churn})"
 
 
 class ConsistencyPlanSampler:
