@@ -3,7 +3,7 @@
 #   python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt                     # planner=cp, N=2
 #   python examples/evaluate.py checkpoint=... planner=dd planner.num_steps=20 eval.episodes=50 eval.seeds=[0,1,2]
 #   python examples/evaluate.py checkpoint=... eval.compare=true   # both planners over eval.cp_steps / dd_steps
-#   python examples/evaluate.py checkpoint=... planner=dd planner.S_churn=10   # DD with EDM's stochastic sampler
+#   python examples/evaluate.py checkpoint=... planner=dd planner.S_churn=40   # DD with EDM's stochastic sampler
 defaults:
   - planner: cp
   - logger: csv

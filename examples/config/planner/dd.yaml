@@ -3,4 +3,4 @@ method: dd
 num_steps: 20
 guidance_scale: 1.0
 target_return: 1.0
-S_churn: 0.0           # EDM's stochastic churn (0: the deterministic ODE sampler; with eval.compare, applies to every DD point)
+S_churn: 0.0           # EDM's stochastic churn (0: the deterministic ODE); with eval.compare, every DD point
