@@ -94,7 +94,7 @@ class TestHeunSampler:
         gen = torch.Generator().manual_seed(1)
         out = heun_sampler(gaussian_denoiser, x_T, sig, S_churn=100.0, generator=gen).flatten()
         ode = heun_sampler(gaussian_denoiser, x_T, sig).flatten()
-        assert abs(out.var().item() / SD**2 - 1) < 0.04  # 4 standard errors of a variance over 40k samples
+        assert abs(out.var().item() / SD**2 - 1) < 0.04  # ~6 standard errors (sqrt(2 / n) = 0.007) of a variance over 40k samples
         assert abs(ode.var().item() / SD**2 - 1) < 0.04
         assert torch.corrcoef(torch.stack([out, ode]))[0, 1] < 0.9
 
