@@ -326,3 +326,51 @@ def test_consistency_check_script(teacher_checkpoint, student_checkpoint, tmp_pa
                           str(teacher_checkpoint), "--students", str(student_checkpoint), "--labels", "a", "b",
                           "--out", str(tmp_path / "bad.json")], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--labels: 2 names for 1 students" in bad.stderr
+
+
+@pytest.fixture(scope="session")
+def cheetah_checkpoints(tmp_path_factory):
+    """A tiny teacher and student on 3,000 steps of HalfCheetah-v5 random data (no behaviour policy needed)."""
+    from torchrl_cplan.data import make_dataset
+
+    root, cache = tmp_path_factory.mktemp("cheetah_data"), tmp_path_factory.mktemp("cheetah_cache")
+    make_dataset("halfcheetah-random", steps=3000, seed=0, root=str(root))
+    data = ["env=halfcheetah-medium", "env.dataset_id=cplan/halfcheetah/random-v0", f"env.datasets_root={root}",
+            f"env.cache_root={cache}"]
+    teacher_dir, student_dir = tmp_path_factory.mktemp("cheetah_teacher"), tmp_path_factory.mktemp("cheetah_student")
+    run_example("train_teacher.py", [*data, *TINY_NET, *COMMON, f"run_dir={teacher_dir}", "train.steps=4"])
+    run_example("distill.py", [f"teacher_checkpoint={teacher_dir / 'checkpoint.pt'}", *COMMON,
+                               f"run_dir={student_dir}", "train.steps=2", "replay_buffer.batch_size=8",
+                               "loss.num_scales=8"])
+    return teacher_dir / "checkpoint.pt", student_dir / "checkpoint.pt"
+
+
+def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_path):
+    """benchmarks/plan_feasibility.py: putting MuJoCo in a dataset state and stepping it with the dataset's action
+    gives back the dataset's next state (the simulator is set up right); every field and the plot are written; a
+    PointMaze checkpoint (goal-augmented states) is refused by name."""
+    teacher, student = cheetah_checkpoints
+    out = tmp_path / "pf.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plan_feasibility.py"), "--planners", f"dd:2:{teacher}",
+                    f"cp:1:{student}", "--batch", "8", "--rollout-steps", "3", "--rollout-envs", "2", "--out",
+                    str(out)], check=True, capture_output=True, timeout=300, cwd=ROOT)
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "seeds", "one_step_change_nmse", "inverse_dynamics_nmse",
+            "data_forward_velocity"} <= set(result)
+    assert result["data_action_nmse"] < 1e-8 < result["one_step_change_nmse"]
+    assert [(e["planner"], e["steps"]) for e in result["planners"]] == [("dd", 2), ("cp", 1)]
+    for e in result["planners"]:
+        assert e["plan_nmse"] > 0 and e["rollout_plan_nmse"] > 0
+        assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
+        assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
+    assert out.with_suffix(".png").is_file()
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plan_feasibility.py"), "--planners",
+                          f"dd:2:{teacher_checkpoint}", "--out", str(tmp_path / "bad.json")], capture_output=True,
+                         text=True, timeout=300, cwd=ROOT)
+    assert bad.returncode != 0 and "its states are goal-augmented" in bad.stderr
+    assert not (tmp_path / "bad.json").exists()
+    with pytest.raises(ValueError, match="'dd:x:path' is not"):
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        from plan_feasibility import parse_planner
+
+        parse_planner("dd:x:path")

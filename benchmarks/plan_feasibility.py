@@ -1,0 +1,224 @@
+"""Can the environment execute the planned next state? (where a planner's score is lost: the plan or the action)
+
+A planner acts by ``a = h(s_C, planned s_{C+1})``. This script draws ``--batch`` dataset states ``s_C`` with their
+``C`` observed predecessors, puts the MuJoCo simulator in each state (``qpos = [0, obs[:nq-1]]``,
+``qvel = obs[nq-1:]``: Gymnasium v5's default observation without the x position, which these dynamics do not
+depend on), and steps it once with three actions:
+
+- the dataset's action ``a_C``: ``data``, the sanity check (reproduces the dataset's ``s_{C+1}`` up to hopper's and
+  walker's velocity clipping in the observation);
+- ``h(s_C, s_{C+1})`` with the dataset's next state: ``inverse_dynamics``, the error of the inverse dynamics alone;
+- ``h(s_C, plan's s_{C+1})`` for each planner: ``plan``, how far the state reached is from the planned one (an
+  infeasible plan, or one the inverse dynamics cannot follow, shows here).
+
+With ``--rollout-steps T`` each planner also acts in closed loop from the environment's reset (``--rollout-envs``
+episodes, evaluation seed ``--rollout-seed``), and the same error is taken on the states it visits itself, step by
+step until its first ``done``: ``rollout_plan_nmse`` and the forward velocity planned and reached at every step
+(the plot beside the JSON file draws them).
+
+Errors are mean squared, in normalised state units (the models' space), next to the dataset's own one-step change
+``||s_{C+1} - s_C||^2`` as the scale to read them against; and the forward velocity (``qvel[0]``) that each plan
+asks for beside the dataset's. Planners are given as ``dd:N:PATH`` (a teacher checkpoint) or ``cp:N:PATH`` (a student).
+
+    python benchmarks/plan_feasibility.py --planners dd:20:runs/.../teacher/step9000.pt \\
+        cp:2:runs/.../distill/step2000.pt --out benchmarks/results/plan_feasibility_halfcheetah.json
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "examples"))
+from _common import header, write_json  # noqa: E402
+
+
+def parse_planner(spec: str) -> tuple[str, int, str]:
+    """``"dd:20:path"`` -> ``("dd", 20, "path")``."""
+    parts = spec.split(":", 2)
+    if len(parts) != 3 or parts[0] not in ("dd", "cp") or not parts[1].isdigit():
+        raise ValueError(f"--planners: {spec!r} is not 'dd:N:PATH' or 'cp:N:PATH'.")
+    return parts[0], int(parts[1]), parts[2]
+
+
+def sample_histories(data, history_length: int, batch: int, generator: torch.Generator) -> torch.Tensor:
+    """Row indices ``[batch]`` of steps with at least ``history_length`` predecessors in their episode."""
+    eligible = torch.nonzero(data.steps["step_count"] >= history_length).squeeze(-1)
+    return eligible[torch.randint(len(eligible), (batch,), generator=generator)]
+
+
+class Simulator:
+    """One Gymnasium MuJoCo env that can be put in the state an observation describes."""
+
+    def __init__(self, gym_id: str, obs_dim: int, **gym_kwargs):
+        import gymnasium as gym
+
+        self.env = gym.make(gym_id, **gym_kwargs)
+        self.env.reset(seed=0)
+        model = self.env.unwrapped.model
+        self.nq, self.nv = model.nq, model.nv
+        if obs_dim != self.nq - 1 + self.nv:
+            raise ValueError(f"{gym_id}: a {obs_dim}-d observation is not (qpos[1:], qvel) of nq={self.nq}, "
+                             f"nv={self.nv}; this check handles Gymnasium v5's default MuJoCo observations only.")
+
+    def step_from(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        qpos = np.concatenate([[0.0], obs[: self.nq - 1]])
+        self.env.unwrapped.set_state(qpos, obs[self.nq - 1:])
+        return self.env.step(action)[0]
+
+    def step_batch(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        out = [self.step_from(o.double().numpy(), a.double().numpy()) for o, a in zip(obs, actions)]
+        return torch.as_tensor(np.stack(out), dtype=torch.float32)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--planners", nargs="+", required=True, help="dd:N:PATH or cp:N:PATH, one or more")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rollout-steps", type=int, default=0, help="closed-loop steps from reset (0: none)")
+    parser.add_argument("--rollout-envs", type=int, default=4)
+    parser.add_argument("--rollout-seed", type=int, default=1000, help="the evaluation seed of the rollouts")
+    parser.add_argument("--out", required=True, help="results JSON")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    specs = [parse_planner(s) for s in args.planners]
+
+    import utils
+    from tensordict import TensorDict
+    from torchrl_cplan.checkpoint import build_inverse_dynamics, load_checkpoint, load_state
+    from torchrl_cplan.data import Normalizer
+    from torchrl_cplan.modules import TrajectoryPlanner
+
+    first = load_checkpoint(specs[0][2], require=("model", "normalizer", "inverse_dynamics", "dataset"))
+    ds, model = first["dataset"], first["model"]
+    if ds.get("goal_key"):
+        raise ValueError(f"{specs[0][2]}: its states are goal-augmented ({ds['id']}, goal_key={ds['goal_key']!r}); "
+                         "this check handles Gymnasium v5's MuJoCo locomotion observations only.")
+    C = model["history_length"]
+    normalizer = Normalizer.from_state_dict(first["normalizer"])
+    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
+    gym_id = ds["env"]["gym_id"]
+    sim = Simulator(gym_id, data.obs_dim, **ds["env"]["gym_kwargs"])
+
+    generator = torch.Generator().manual_seed(args.seed)
+    rows = sample_histories(data, C, args.batch, generator)
+    obs = data.steps["observation"]
+    history = torch.stack([obs[rows - C + k] for k in range(C + 1)], dim=1)  # [B, C + 1, D]
+    current, action = history[:, -1], data.steps["action"][rows]
+    true_next = data.steps["next", "observation"][rows]
+
+    def nmse(x, y):  # mean squared error in normalised units
+        return float(((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean())
+
+    idm = build_inverse_dynamics(model)
+    load_state(idm, first["inverse_dynamics"], "inverse_dynamics", specs[0][2])
+    idm.eval()
+    low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
+    with torch.no_grad():
+        idm_action = idm(normalizer.normalize(current), normalizer.normalize(true_next)).clamp(low, high)
+    reached_data = sim.step_batch(current, action)
+    reached_idm = sim.step_batch(current, idm_action)
+    vel = sim.nq - 1  # qvel[0], the forward velocity
+    result = header("cpu", seeds=[args.seed], task=ds["task"], dataset=ds["id"], gym_id=gym_id, batch=args.batch,
+                    history_length=C, one_step_change_nmse=nmse(true_next, current),
+                    data_action_nmse=nmse(reached_data, true_next),
+                    inverse_dynamics_nmse=nmse(reached_idm, true_next),
+                    inverse_dynamics_action_mse=float(((idm_action - action) ** 2).mean()),
+                    data_forward_velocity=float(true_next[:, vel].mean()), planners=[])
+    print(f"{ds['task']}: one-step change {result['one_step_change_nmse']:.4f}, dataset action "
+          f"{result['data_action_nmse']:.5f}, inverse dynamics on the true next state "
+          f"{result['inverse_dynamics_nmse']:.4f}; dataset forward velocity {result['data_forward_velocity']:.2f}")
+    for method, steps, path in specs:
+        other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
+        if other != ds["id"]:
+            raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
+        planner = TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
+        td = TensorDict({"observation_history": history, "step_count": torch.full((args.batch, 1), C)},
+                        [args.batch])
+        with torch.no_grad():
+            td = planner(td)
+        planned_next = td["plan"][:, 1]
+        reached = sim.step_batch(current, td["action"].clamp(low, high))
+        entry = {"planner": method, "steps": steps, "checkpoint": path,
+                 "plan_nmse": nmse(reached, planned_next), "plan_vs_data_nmse": nmse(planned_next, true_next),
+                 "planned_forward_velocity": float(planned_next[:, vel].mean()),
+                 "reached_forward_velocity": float(reached[:, vel].mean())}
+        if args.rollout_steps:
+            entry.update(closed_loop(planner, ds, args, nmse, vel))
+        result["planners"].append(entry)
+        print(f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
+              f"{entry['plan_vs_data_nmse']:.4f}, forward velocity planned {entry['planned_forward_velocity']:.2f} "
+              f"reached {entry['reached_forward_velocity']:.2f}"
+              + (f"; closed loop: reached vs planned {entry['rollout_plan_nmse']:.4f}, forward velocity reached "
+                 f"{np.mean(entry['rollout_reached_forward_velocity']):.2f}" if args.rollout_steps else ""))
+    out = Path(args.out)
+    write_json(out, result)
+    if args.rollout_steps:
+        plot(result, out.with_suffix(".png"))
+    return result
+
+
+def closed_loop(planner, dataset: dict, args, nmse, vel: int) -> dict:
+    """The planner acting from reset: per-step error of the reached next state against the planned one, and the
+    forward velocity planned and reached (means over the episodes still in their first episode)."""
+    import utils
+
+    env = utils.make_eval_env(dataset, planner, num_envs=args.rollout_envs)
+    env.set_seed(args.rollout_seed)
+    threads = torch.get_num_threads()
+    with torch.no_grad():
+        rollout = env.rollout(args.rollout_steps, planner, break_when_any_done=False)
+    env.close()
+    torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
+    rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
+    done = rollout["next", "done"].squeeze(-1).long()
+    alive = ((done.cumsum(-1) - done) == 0).float()  # up to and including the first done
+    planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]
+    error = ((planner.normalizer.normalize(planned) - planner.normalizer.normalize(reached)) ** 2).mean(-1)
+    count = alive.sum(0).clamp_min(1)
+    return {"rollout_envs": args.rollout_envs, "rollout_seed": args.rollout_seed,
+            "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
+            "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
+            "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
+            "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
+            "rollout_alive": alive.sum(0).tolist()}
+
+
+def plot(result: dict, path: Path) -> None:
+    """Closed loop, per step: forward velocity planned (dashed) and reached (solid), and the reached-vs-planned error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_v, ax_e) = plt.subplots(1, 2, figsize=(11, 3.8))
+    for k, entry in enumerate(result["planners"]):
+        label, color = f"{entry['planner'].upper()} N={entry['steps']}", f"C{k}"
+        ax_v.plot(entry["rollout_planned_forward_velocity"], ls="--", color=color, label=f"{label} planned")
+        ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
+        ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)
+    ax_v.axhline(result["data_forward_velocity"], color="gray", ls=":", label="dataset mean")
+    ax_e.axhline(result["one_step_change_nmse"], color="gray", ls=":", label="dataset one-step change")
+    ax_e.axhline(result["inverse_dynamics_nmse"], color="gray", ls="-.", label="inverse dynamics, true next state")
+    ax_v.set_xlabel("environment step")
+    ax_v.set_ylabel("forward velocity (qvel[0])")
+    ax_e.set_xlabel("environment step")
+    ax_e.set_ylabel("MSE reached vs planned next state")
+    ax_e.set_yscale("log")
+    ax_v.legend(fontsize=7)
+    ax_e.legend(fontsize=7)
+    fig.suptitle(f"{result['task']}: closed loop from reset, {result['planners'][0]['rollout_envs']} episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
