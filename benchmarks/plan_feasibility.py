@@ -92,17 +92,21 @@ def main(argv=None) -> dict:
 
     import utils
     from tensordict import TensorDict
-    from torchrl_cplan.checkpoint import build_inverse_dynamics, load_checkpoint, load_state
-    from torchrl_cplan.data import Normalizer
+    from torchrl_cplan.checkpoint import load_checkpoint
     from torchrl_cplan.modules import TrajectoryPlanner
 
-    first = load_checkpoint(specs[0][2], require=("model", "normalizer", "inverse_dynamics", "dataset"))
-    ds, model = first["dataset"], first["model"]
+    ds = load_checkpoint(specs[0][2], require=("dataset",))["dataset"]
     if ds.get("goal_key"):
         raise ValueError(f"{specs[0][2]}: its states are goal-augmented ({ds['id']}, goal_key={ds['goal_key']!r}); "
                          "this check handles Gymnasium v5's MuJoCo locomotion observations only.")
-    C = model["history_length"]
-    normalizer = Normalizer.from_state_dict(first["normalizer"])
+    for _, _, path in specs[1:]:
+        other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
+        if other != ds["id"]:
+            raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
+    planners = [TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
+                for method, steps, path in specs]
+    # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)
+    idm, normalizer, C = planners[0].inverse_dynamics, planners[0].normalizer, planners[0].history_length
     data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
     gym_id = ds["env"]["gym_id"]
     sim = Simulator(gym_id, data.obs_dim, **ds["env"]["gym_kwargs"])
@@ -117,9 +121,6 @@ def main(argv=None) -> dict:
     def nmse(x, y):  # mean squared error in normalised units
         return float(((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean())
 
-    idm = build_inverse_dynamics(model)
-    load_state(idm, first["inverse_dynamics"], "inverse_dynamics", specs[0][2])
-    idm.eval()
     low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
     with torch.no_grad():
         idm_action = idm(normalizer.normalize(current), normalizer.normalize(true_next)).clamp(low, high)
@@ -135,11 +136,7 @@ def main(argv=None) -> dict:
     print(f"{ds['task']}: one-step change {result['one_step_change_nmse']:.4f}, dataset action "
           f"{result['data_action_nmse']:.5f}, inverse dynamics on the true next state "
           f"{result['inverse_dynamics_nmse']:.4f}; dataset forward velocity {result['data_forward_velocity']:.2f}")
-    for method, steps, path in specs:
-        other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
-        if other != ds["id"]:
-            raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
-        planner = TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
+    for (method, steps, path), planner in zip(specs, planners):
         td = TensorDict({"observation_history": history, "step_count": torch.full((args.batch, 1), C)},
                         [args.batch])
         with torch.no_grad():
@@ -151,7 +148,7 @@ def main(argv=None) -> dict:
                  "planned_forward_velocity": float(planned_next[:, vel].mean()),
                  "reached_forward_velocity": float(reached[:, vel].mean())}
         if args.rollout_steps:
-            entry.update(closed_loop(planner, ds, args, nmse, vel))
+            entry.update(closed_loop(planner, ds, args, normalizer, vel))
         result["planners"].append(entry)
         print(f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
               f"{entry['plan_vs_data_nmse']:.4f}, forward velocity planned {entry['planned_forward_velocity']:.2f} "
@@ -165,10 +162,11 @@ def main(argv=None) -> dict:
     return result
 
 
-def closed_loop(planner, dataset: dict, args, nmse, vel: int) -> dict:
+def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
     """The planner acting from reset: per-step error of the reached next state against the planned one, and the
     forward velocity planned and reached (means over the episodes still in their first episode)."""
     import utils
+    from evaluate import first_episode_mask
 
     env = utils.make_eval_env(dataset, planner, num_envs=args.rollout_envs)
     env.set_seed(args.rollout_seed)
@@ -178,10 +176,9 @@ def closed_loop(planner, dataset: dict, args, nmse, vel: int) -> dict:
     env.close()
     torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
-    done = rollout["next", "done"].squeeze(-1).long()
-    alive = ((done.cumsum(-1) - done) == 0).float()  # up to and including the first done
+    alive = first_episode_mask(rollout).float()
     planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]
-    error = ((planner.normalizer.normalize(planned) - planner.normalizer.normalize(reached)) ** 2).mean(-1)
+    error = ((normalizer.normalize(planned) - normalizer.normalize(reached)) ** 2).mean(-1)
     count = alive.sum(0).clamp_min(1)
     return {"rollout_envs": args.rollout_envs, "rollout_seed": args.rollout_seed,
             "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),

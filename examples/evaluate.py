@@ -47,12 +47,15 @@ class TimedPolicy:
         return out
 
 
+def first_episode_mask(rollout) -> torch.Tensor:
+    """``[E, T]`` bool: the steps of ``[E, T]`` rollouts up to and including each environment's first ``done``."""
+    done = rollout["next", "done"].squeeze(-1).long()
+    return (done.cumsum(-1) - done) == 0
+
+
 def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
     """Return and success (any positive reward) of the first episode of each environment of ``[E, T]`` rollouts."""
-    reward = rollout["next", "reward"].squeeze(-1)
-    done = rollout["next", "done"].squeeze(-1).long()
-    in_first = (done.cumsum(-1) - done) == 0  # steps up to and including the first done
-    first = reward * in_first
+    first = rollout["next", "reward"].squeeze(-1) * first_episode_mask(rollout)
     return first.sum(-1).double().numpy(), (first > 0).any(-1).numpy()
 
 

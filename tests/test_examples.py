@@ -369,8 +369,8 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
                          text=True, timeout=300, cwd=ROOT)
     assert bad.returncode != 0 and "its states are goal-augmented" in bad.stderr
     assert not (tmp_path / "bad.json").exists()
-    with pytest.raises(ValueError, match="'dd:x:path' is not"):
-        sys.path.insert(0, str(ROOT / "benchmarks"))
-        from plan_feasibility import parse_planner
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from plan_feasibility import parse_planner
 
+    with pytest.raises(ValueError, match="'dd:x:path' is not"):
         parse_planner("dd:x:path")
