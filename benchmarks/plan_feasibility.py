@@ -168,13 +168,9 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
     import utils
     from evaluate import first_episode_mask
 
-    env = utils.make_eval_env(dataset, planner, num_envs=args.rollout_envs)
-    env.set_seed(args.rollout_seed)
-    threads = torch.get_num_threads()
-    with torch.no_grad():
+    with utils.eval_env(dataset, planner, num_envs=args.rollout_envs) as env, torch.no_grad():
+        env.set_seed(args.rollout_seed)
         rollout = env.rollout(args.rollout_steps, planner, break_when_any_done=False)
-    env.close()
-    torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
     alive = first_episode_mask(rollout).float()
     planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]

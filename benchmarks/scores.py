@@ -153,16 +153,14 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
         def make_env_transforms(self):
             return Compose()
 
-    env = utils.make_eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20), max_episode_steps=max_episode_steps)
     max_steps = int(max_episode_steps or evaluate_example._registered_max_steps(ds))
-    returns, start, threads = [], time.perf_counter(), torch.get_num_threads()
-    env.set_seed(seed)
-    while len(returns) < episodes:
-        with torch.no_grad():
-            rollout = env.rollout(max_steps, policy, break_when_any_done=False)
-        returns.extend(np.atleast_1d(evaluate_example.first_episode_returns(rollout)[0]).tolist())
-    env.close()
-    torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
+    returns, start = [], time.perf_counter()
+    with utils.eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20), max_episode_steps=max_episode_steps) as env:
+        env.set_seed(seed)
+        while len(returns) < episodes:
+            with torch.no_grad():
+                rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+            returns.extend(np.atleast_1d(evaluate_example.first_episode_returns(rollout)[0]).tolist())
     returns = np.asarray(returns[:episodes])
     scores = np.asarray(normalized_score(ds["task"], returns))
     result = {"normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),

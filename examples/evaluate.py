@@ -69,33 +69,30 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         return_plan=bool(ev.draw_plans), **sampler_options,
     )
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
-    threads = torch.get_num_threads()
-    env = utils.make_eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
-                              max_episode_steps=ev.max_episode_steps, device=device)
     max_steps = int(ev.max_episode_steps or _registered_max_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)
     returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
     rounds = math.ceil(int(ev.episodes) / num_envs)
     bar = tqdm(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
                disable=not cfg.logger.progress, dynamic_ncols=True, leave=False)
-    for seed in ev.seeds:
-        env.set_seed(int(seed))
-        planner.set_seed(int(seed))
-        for r in range(rounds):
-            start = time.perf_counter()
-            rollout = env.rollout(max_steps, policy, break_when_any_done=False,
-                                  callback=lambda *_: bar.update(1))
-            env_time += time.perf_counter() - start
-            env_steps += rollout.numel()
-            ret, succ = first_episode_returns(rollout.cpu())
-            returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
-            successes.extend(np.atleast_1d(succ).tolist())
-            if plans is None and ev.draw_plans and "plan" in rollout.keys():
-                plans = {"plan": rollout["plan"][0].cpu().numpy(),
-                         "observation": rollout["observation"][0].cpu().numpy()}
+    with utils.eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
+                        max_episode_steps=ev.max_episode_steps, device=device) as env:
+        for seed in ev.seeds:
+            env.set_seed(int(seed))
+            planner.set_seed(int(seed))
+            for r in range(rounds):
+                start = time.perf_counter()
+                rollout = env.rollout(max_steps, policy, break_when_any_done=False,
+                                      callback=lambda *_: bar.update(1))
+                env_time += time.perf_counter() - start
+                env_steps += rollout.numel()
+                ret, succ = first_episode_returns(rollout.cpu())
+                returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
+                successes.extend(np.atleast_1d(succ).tolist())
+                if plans is None and ev.draw_plans and "plan" in rollout.keys():
+                    plans = {"plan": rollout["plan"][0].cpu().numpy(),
+                             "observation": rollout["observation"][0].cpu().numpy()}
     bar.close()
-    env.close()
-    torch.set_num_threads(threads)  # TorchRL's batched env raises the thread count when it closes
     returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
         else np.asarray(returns)
     scores = np.asarray(normalized_score(checkpoint["dataset"]["task"], returns))

@@ -6,6 +6,7 @@ the data (state or action size), or a config key that does not exist (hydra's st
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -362,3 +363,17 @@ def make_eval_env(dataset: Mapping, planner, *, num_envs: int = 1, parallel: boo
                          f"the checkpoint's networks take {planner.obs_dim}-d states.")
     env.append_transform(planner.make_env_transforms())
     return env.to(device) if str(device) != "cpu" else env
+
+
+@contextlib.contextmanager
+def eval_env(dataset: Mapping, planner, **kwargs):
+    """:func:`make_eval_env` as a context: the environment is closed on exit (errors included), and torch's
+    thread count, which TorchRL's batched environments raise when they close, is put back to what it was."""
+    threads = torch.get_num_threads()
+    env = make_eval_env(dataset, planner, **kwargs)
+    try:
+        yield env
+    finally:
+        if not env.is_closed:  # a batched env that never started is closed already, and closing it raises
+            env.close()
+        torch.set_num_threads(threads)

@@ -144,6 +144,28 @@ class TestEvaluate:
             evaluate.run(cfg)
 
 
+    def test_eval_env_closes_and_restores_threads(self, teacher_checkpoint):
+        import utils
+        from torchrl_cplan import TrajectoryPlanner
+        from torchrl_cplan.checkpoint import load_checkpoint
+
+        planner = TrajectoryPlanner.from_checkpoint(teacher_checkpoint, method="dd", num_steps=2)
+        dataset = load_checkpoint(teacher_checkpoint)["dataset"]
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            with pytest.raises(RuntimeError, match="inside"):
+                with utils.eval_env(dataset, planner, num_envs=2) as env:
+                    env.reset()  # starts the batched env's workers
+                    assert env.batch_size == (2,) and not env.is_closed
+                    raise RuntimeError("inside")
+            assert env.is_closed and torch.get_num_threads() == 1
+            with utils.eval_env(dataset, planner, num_envs=2) as env:
+                pass  # never started: leaving must not raise
+        finally:
+            torch.set_num_threads(threads)
+
+
 class TestResume:
     def test_20_steps_equal_10_resume_10(self, datasets, tmp_path):
         import train_teacher
