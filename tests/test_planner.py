@@ -269,6 +269,24 @@ class TestTrajectoryPlanner:
         assert td["action"].shape == (ACT,) and td["plan"].shape == (H, OBS)
         assert planner.device == torch.device("cpu")
 
+    @pytest.mark.parametrize("method", ["cp", "dd"])
+    def test_compiled_denoiser_gives_the_same_actions(self, method):
+        # aot_eager traces the denoiser with dynamo and AOTAutograd (what inductor would get) without a C++ build
+        history = TensorDict({"observation_history": torch.randn(3, (C + 1) * OBS)}, [3])
+        eager = make_planner(method, num_steps=2, seed=0, return_plan=True)
+        compiled = make_planner(method, num_steps=2, seed=0, return_plan=True)
+        graphs = []
+
+        def backend(gm, example_inputs):
+            graphs.append(gm)
+            return torch._dynamo.lookup_backend("aot_eager")(gm, example_inputs)
+
+        compiled.compile_denoiser(backend=backend, fullgraph=True)
+        a, b = eager(history.clone()), compiled(history.clone())
+        assert graphs, "the compiled planner never ran its denoiser through torch.compile"
+        torch.testing.assert_close(b["plan"], a["plan"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(b["action"], a["action"], rtol=1e-5, atol=1e-5)
+
     @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
     def test_cuda(self):
         planner = make_planner("cp", device="cuda", seed=0)
