@@ -116,6 +116,32 @@ class TestDistill:
             distill.train(cfg)
 
 
+def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
+    """train.amp=true (bf16 autocast on CPU) trains both stages: finite losses, float32 weights in the checkpoints."""
+    import math
+
+    from torchrl_cplan.checkpoint import load_checkpoint
+
+    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}",
+                                     "train.steps=4", "train.amp=true"])
+    run_example("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, f"run_dir={tmp_path / 'd'}",
+                               "train.steps=4", "replay_buffer.batch_size=8", "loss.num_scales=8", "train.amp=true"])
+    for stage, run, key, loss in (("teacher", "t", "teacher", "loss_edm"), ("distill", "d", "student",
+                                                                             "loss_consistency")):
+        ckpt = load_checkpoint(tmp_path / run / "checkpoint.pt")
+        assert ckpt["config"]["train"]["amp"] is True
+        assert all(v.dtype == torch.float32 for v in ckpt[key].values() if v.is_floating_point())
+        rows = (tmp_path / run / "logs" / stage / "scalars" / "train" / f"{loss}.csv").read_text().split()
+        values = [float(r.split(",")[-1]) for r in rows]
+        assert len(values) == 2 and all(math.isfinite(v) for v in values), rows
+    # the same 4 teacher steps in float32: bf16 changes the loss a little (autocast is really on), not a lot
+    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 'f'}",
+                                     "train.steps=4"])
+    first = [float((tmp_path / r / "logs/teacher/scalars/train/loss_edm.csv").read_text().split()[0].split(",")[-1])
+             for r in ("t", "f")]
+    assert first[0] != first[1] and first[0] == pytest.approx(first[1], rel=0.05), first
+
+
 class TestEvaluate:
     def test_smoke_both_planners_json_and_plots(self, student_checkpoint, tmp_path):
         proc = run_example("evaluate.py", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *COMMON,
