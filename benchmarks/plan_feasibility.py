@@ -52,6 +52,11 @@ def sample_histories(data, history_length: int, batch: int, generator: torch.Gen
     return eligible[torch.randint(len(eligible), (batch,), generator=generator)]
 
 
+def squared_error(normalizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``[...]``: the mean squared difference of ``[..., D]`` states over D, in normalised units."""
+    return ((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean(-1)
+
+
 class Simulator:
     """One Gymnasium MuJoCo env that can be put in the state an observation describes."""
 
@@ -118,8 +123,8 @@ def main(argv=None) -> dict:
     current, action = history[:, -1], data.steps["action"][rows]
     true_next = data.steps["next", "observation"][rows]
 
-    def nmse(x, y):  # mean squared error in normalised units
-        return float(((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean())
+    def nmse(x, y):
+        return float(squared_error(normalizer, x, y).mean())
 
     low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
     with torch.no_grad():
@@ -174,7 +179,7 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
     alive = first_episode_mask(rollout).float()
     planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]
-    error = ((normalizer.normalize(planned) - normalizer.normalize(reached)) ** 2).mean(-1)
+    error = squared_error(normalizer, planned, reached)  # [E, T]
     count = alive.sum(0).clamp_min(1)
     return {"rollout_envs": args.rollout_envs, "rollout_seed": args.rollout_seed,
             "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),

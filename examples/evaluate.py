@@ -73,10 +73,10 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     policy = TimedPolicy(planner)
     returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
     rounds = math.ceil(int(ev.episodes) / num_envs)
-    bar = tqdm(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
-               disable=not cfg.logger.progress, dynamic_ncols=True, leave=False)
     with utils.eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
-                        max_episode_steps=ev.max_episode_steps, device=device) as env:
+                        max_episode_steps=ev.max_episode_steps, device=device) as env, \
+            tqdm(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
+                 disable=not cfg.logger.progress, dynamic_ncols=True, leave=False) as bar:
         for seed in ev.seeds:
             env.set_seed(int(seed))
             planner.set_seed(int(seed))
@@ -92,7 +92,6 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                 if plans is None and ev.draw_plans and "plan" in rollout.keys():
                     plans = {"plan": rollout["plan"][0].cpu().numpy(),
                              "observation": rollout["observation"][0].cpu().numpy()}
-    bar.close()
     returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
         else np.asarray(returns)
     scores = np.asarray(normalized_score(checkpoint["dataset"]["task"], returns))

@@ -169,7 +169,6 @@ class TestEvaluate:
         with pytest.raises(ValueError, match="student"):
             evaluate.run(cfg)
 
-
     def test_eval_env_closes_and_restores_threads(self, teacher_checkpoint):
         import utils
         from torchrl_cplan import TrajectoryPlanner
