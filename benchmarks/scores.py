@@ -77,7 +77,7 @@ def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes
     run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
          "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
          f"eval.dd_steps=[{','.join(map(str, dd_steps))}]", f"eval.episodes={episodes}", f"eval.seeds=[{seed}]",
-         f"eval.num_envs={min(episodes, 20)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
+         f"eval.num_envs={min(episodes, args.eval_envs)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
          f"num_threads={args.threads}", "logger=csv", "logger.progress=false", "eval.draw_plans=false"], log)
     return json.loads(out.read_text())["results"]
 
@@ -123,7 +123,7 @@ def _score(results: list[dict], seed: int) -> dict:
 
 
 def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episodes: int, out: Path,
-                      max_episode_steps: int | None = None) -> dict:
+                      max_episode_steps: int | None = None, num_envs: int = 20) -> dict:
     import numpy as np
     import torch
     from torchrl.envs.transforms import Compose
@@ -155,7 +155,7 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
 
     max_steps = int(max_episode_steps or evaluate_example._registered_max_steps(ds))
     returns, start = [], time.perf_counter()
-    with utils.eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, 20), max_episode_steps=max_episode_steps) as env:
+    with utils.eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, num_envs), max_episode_steps=max_episode_steps) as env:
         env.set_seed(seed)
         while len(returns) < episodes:
             with torch.no_grad():
@@ -211,7 +211,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     results += evaluate(work / "distill" / f"step{best_student['step']}.pt",
                         work / f"eval_cp_step{best_student['step']}", args, cp_steps, [], args.episodes, log)
     bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json",
-                           args.max_episode_steps)
+                           args.max_episode_steps, args.eval_envs)
     entries = [{
         "task": task, "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]], "steps": r["num_steps"],
         "normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
@@ -323,6 +323,8 @@ def main(argv=None):
                         help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)")
     parser.add_argument("--curve-seed", type=int, default=1000,
                         help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)")
+    parser.add_argument("--eval-envs", type=int, default=20,
+                        help="environments stepped together in an evaluation (a batch of planner calls)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="episode cap (default: the env's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--figure-task", default="hopper-medium-expert", help="task evaluated over every N (Figure 2)")
@@ -363,7 +365,7 @@ def main(argv=None):
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
         settings = {k: getattr(args, k) for k in (
             "teacher_steps", "eval_every", "distill_steps", "distill_eval_every", "episodes", "curve_episodes",
-            "student_curve_episodes", "curve_seed", "max_episode_steps", "data_steps", "teacher_args",
+            "student_curve_episodes", "curve_seed", "eval_envs", "max_episode_steps", "data_steps", "teacher_args",
             "distill_distance", "distill_args", "figure_task", "figure_cp_steps", "figure_dd_steps")}
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
             e["command"], e["settings"] = now["command"], settings
