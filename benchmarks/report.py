@@ -48,17 +48,44 @@ def cell(entries: list[dict], planner: str, steps) -> list[dict]:
     return [e for e in entries if e["planner"] == planner and (steps is None or e["steps"] == steps)]
 
 
+PAPER_SAMPLES = 200_000 * 512  # the paper's teacher: 2e5 steps at batch 512
+
+
+def per_seed_gaps(rows: list[dict]) -> dict[int, float]:
+    """CP N=2 minus DD N=20 for every training seed that has both cells."""
+    gaps = {}
+    for seed in sorted({s for e in rows for s in e["seeds"]}):
+        cp, dd = (cell([e for e in rows if e["seeds"] == [seed]], *key)
+                  for key in (("consistency", 2), ("decision_diffuser", 20)))
+        if cp and dd:
+            gaps[seed] = pooled(cp)[0] - pooled(dd)[0]
+    return gaps
+
+
+def gap_standard_error(rows: list[dict]) -> float:
+    """The standard error of CP N=2 minus DD N=20: over the training seeds' gaps where there are several (sample
+    std / sqrt(seeds)), else from the episodes (sqrt(std_cp^2 / n_cp + std_dd^2 / n_dd), episodes independent)."""
+    gaps = list(per_seed_gaps(rows).values())
+    if len(gaps) >= 2:
+        return statistics.stdev(gaps) / math.sqrt(len(gaps))
+    (_, s_cp, n_cp), (_, s_dd, n_dd) = (pooled(cell(rows, *key))
+                                        for key in (("consistency", 2), ("decision_diffuser", 20)))
+    return math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
+
+
+def samples_share(rows: list[dict]) -> str:
+    """The teacher's training samples (steps x batch) as a share of the paper's, per distinct teacher."""
+    # Entries written before teacher_batch_size was recorded all ran the cpu preset (batch 256).
+    shares = sorted({e["teacher_steps"] * e.get("teacher_batch_size", 256) / PAPER_SAMPLES
+                     for e in rows if e.get("teacher_steps") is not None})
+    return ",".join(f"{100 * x:.1f}%" for x in shares) or "–"
+
+
 def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
     """One line per task trained on several seeds: CP N=2 minus DD N=20 seed by seed, then over the seeds."""
     lines = []
     for task in tasks:
-        rows = [e for e in entries if e["task"] == task]
-        gaps = {}
-        for seed in sorted({s for e in rows for s in e["seeds"]}):
-            cp, dd = (cell([e for e in rows if e["seeds"] == [seed]], *key)
-                      for key in (("consistency", 2), ("decision_diffuser", 20)))
-            if cp and dd:
-                gaps[seed] = pooled(cp)[0] - pooled(dd)[0]
+        gaps = per_seed_gaps([e for e in entries if e["task"] == task])
         if len(gaps) < 2:
             continue
         values = list(gaps.values())
@@ -73,8 +100,8 @@ def table(payload: dict) -> str:
     entries = payload["entries"]
     tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
     tasks += sorted({e["task"] for e in entries} - set(tasks))
-    head = ["task", "seeds", "teacher / student steps", *(c[2] for c in COLUMNS), "CP2 − DD20", "CP2 − BC", "ms/action DD20 / CP2",
-            "paper DD / CP / BC"]
+    head = ["task", "seeds", "teacher / student steps", "teacher samples / paper's", *(c[2] for c in COLUMNS),
+            "CP2 − DD20 ± s.e.", "CP2 − BC", "ms/action DD20 / CP2", "paper DD / CP / BC"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for task in tasks:
         rows = [e for e in entries if e["task"] == task]
@@ -94,17 +121,22 @@ def table(payload: dict) -> str:
         gaps = ["–" if not {("consistency", 2), other} <= set(means)
                 else f"{means[('consistency', 2)] - means[other]:+.1f}"
                 for other in (("decision_diffuser", 20), ("behaviour_cloning", None))]
+        if gaps[0] != "–":
+            gaps[0] += f" ± {gap_standard_error(rows):.1f}"
         ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})
         ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))
         steps = f"{','.join(map(str, teacher)) or '–'} / {','.join(map(str, student)) or '–'}"
-        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps,
+        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps, samples_share(rows),
                                         *values, *gaps, ms, ref]) + " |")
     episodes = sorted({e["episodes"] for e in entries})
+    presets = sorted({next((a.split("=", 1)[1] for a in e.get("settings", {}).get("teacher_args", [])
+                            if a.startswith("preset=")), "cpu") for e in entries})
     lines.extend(seed_gaps(entries, tasks))
     lines.append("")
-    lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), cpu preset, "
+    lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), "
+                 f"{'/'.join(presets)} preset, "
                  f"{'/'.join(map(str, episodes))} evaluation episodes per seed, date {payload.get('date', '?')}; "
                  "the paper's columns are its Tables 1 and 2 (D4RL v2 files; for PointMaze U-Maze its Maze2D "
                  "U-Maze row with Diffuser in the DD column) and are not the same measurement.")

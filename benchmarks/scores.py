@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -82,11 +83,23 @@ def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes
     return json.loads(out.read_text())["results"]
 
 
+def plateaued(curve: list[dict]) -> bool:
+    """The stopping rule of ``--until-plateau``: the last scored chunk rose over the one before it by no more than
+    the standard error of their difference (each point's ``std / sqrt(episodes)``, episodes independent)."""
+    points = [c for c in curve if "normalized_score_mean" in c]
+    if len(points) < 2:
+        return False
+    a, b = points[-2:]
+    se = math.sqrt(sum(p["normalized_score_std"] ** 2 / p["episodes"] for p in (a, b)))
+    return b["normalized_score_mean"] - a["normalized_score_mean"] <= se
+
+
 def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, total: int, curve_file: Path,
-                    score, episodes: int, log: Path) -> list[dict]:
+                    score, episodes: int, log: Path, until_plateau: bool = False) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
-    ``episodes`` episodes (a point scored on another count is scored again).
+    ``episodes`` episodes (a point scored on another count is scored again). With ``until_plateau``, stop after
+    the first chunk that :func:`plateaued` (``total`` is then the cap).
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
@@ -113,6 +126,9 @@ def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, tot
             point.update(score(kept, target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
+        done_curve = [c for c in curve if c["step"] <= target and c["step"] % every == 0]
+        if until_plateau and plateaued(done_curve):
+            return done_curve
     return [c for c in curve if c["step"] <= total and c["step"] % every == 0]
 
 
@@ -155,7 +171,8 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
 
     max_steps = int(max_episode_steps or evaluate_example._registered_max_steps(ds))
     returns, start = [], time.perf_counter()
-    with utils.eval_env(ds, _Shim(obs_dim), num_envs=min(episodes, num_envs), max_episode_steps=max_episode_steps) as env:
+    num_envs = min(episodes, num_envs)
+    with utils.eval_env(ds, _Shim(obs_dim), num_envs=num_envs, max_episode_steps=max_episode_steps) as env:
         env.set_seed(seed)
         while len(returns) < episodes:
             with torch.no_grad():
@@ -171,6 +188,7 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
 
 
 def run_task(task: str, seed: int, args) -> list[dict]:
+    from torchrl_cplan.checkpoint import load_checkpoint
     from torchrl_cplan.data import make_dataset
     from torchrl_cplan.data.generation.recipes import get_recipe
 
@@ -190,7 +208,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
                     *args.teacher_args],
         teacher, args.eval_every, args.teacher_steps, work / "curve.json",
         lambda kept, k: _score(evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log,
-                                        args.curve_seed), args.curve_seed), args.curve_episodes, log)
+                                        args.curve_seed), args.curve_seed), args.curve_episodes, log,
+        args.until_plateau)
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
 
@@ -202,7 +221,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         student, args.distill_eval_every or args.distill_steps, args.distill_steps, work / "distill_curve.json",
         lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [],
                                         args.student_curve_episodes, log, args.curve_seed), args.curve_seed),
-        args.student_curve_episodes, log)
+        args.student_curve_episodes, log, args.until_plateau)
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
 
     # 4. both planners on the evaluation seed (every N of Figure 2 on --figure-task), 5. behaviour cloning
@@ -212,12 +231,16 @@ def run_task(task: str, seed: int, args) -> list[dict]:
                         work / f"eval_cp_step{best_student['step']}", args, cp_steps, [], args.episodes, log)
     bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json",
                            args.max_episode_steps, args.eval_envs)
+    teacher_batch = load_checkpoint(best_ckpt, require=("config",))["config"]["replay_buffer"]["batch_size"]
+    stops = {stage: ("plateau" if args.until_plateau and plateaued(c) else "cap")
+             for stage, c in (("teacher", curve), ("student", distill_curve))}
     entries = [{
         "task": task, "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]], "steps": r["num_steps"],
         "normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
         "episodes": r["episodes"], "seeds": [seed], "ms_per_action": r["ms_per_action_median"],
         "return_mean": r["return_mean"], "guidance_scale": r["guidance_scale"],
         "teacher_steps": best["step"], "distill_steps": best_student["step"] if r["method"] == "cp" else None,
+        "teacher_batch_size": teacher_batch, "stopped": stops,
     } for r in results]
     entries.append({"task": task, "planner": "behaviour_cloning", "steps": None, **{k: bc[k] for k in (
         "normalized_score_mean", "normalized_score_std", "episodes", "return_mean")}, "seeds": [seed],
@@ -316,6 +339,9 @@ def main(argv=None):
     parser.add_argument("--teacher-steps", type=int, default=9000)
     parser.add_argument("--eval-every", type=int, default=3000)
     parser.add_argument("--distill-steps", type=int, default=6000)
+    parser.add_argument("--until-plateau", action="store_true",
+                        help="stop each stage once its chunk score stops rising (within the standard error of the "
+                             "difference); --teacher-steps / --distill-steps are then the caps")
     parser.add_argument("--distill-eval-every", type=int, default=2000, help="student chunk (0: one chunk)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5, help="episodes per teacher chunk score (DD N=20)")
@@ -364,9 +390,9 @@ def main(argv=None):
         payload.update({k: v for k, v in now.items() if k in ("command", "date", "machine", "versions")})
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
         settings = {k: getattr(args, k) for k in (
-            "teacher_steps", "eval_every", "distill_steps", "distill_eval_every", "episodes", "curve_episodes",
-            "student_curve_episodes", "curve_seed", "eval_envs", "max_episode_steps", "data_steps", "teacher_args",
-            "distill_distance", "distill_args", "figure_task", "figure_cp_steps", "figure_dd_steps")}
+            "teacher_steps", "eval_every", "distill_steps", "until_plateau", "distill_eval_every", "episodes",
+            "curve_episodes", "student_curve_episodes", "curve_seed", "eval_envs", "max_episode_steps", "data_steps",
+            "teacher_args", "distill_distance", "distill_args", "figure_task", "figure_cp_steps", "figure_dd_steps")}
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
             e["command"], e["settings"] = now["command"], settings
         payload["entries"].extend(entries)

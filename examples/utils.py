@@ -16,6 +16,7 @@ from typing import Any, Mapping
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl._utils import logger as torchrl_logger
 from torch import nn
 
 from torchrl_cplan.checkpoint import load_checkpoint, model_config, save_checkpoint
@@ -38,7 +39,16 @@ def setup(cfg: DictConfig) -> DistributedContext:
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     seed_everything(int(cfg.seed))
+    if ctx.is_main and cfg.get("train") is not None:
+        torchrl_logger.info(f"{cfg.stage}: {training_path(cfg.train, ctx.device)}")
     return ctx
+
+
+def training_path(train_cfg: DictConfig, device: torch.device) -> str:
+    """What a training run executes, in words: device, precision, compilation and threads."""
+    precision = "bf16 autocast (float32 weights)" if train_cfg.get("amp") else "float32"
+    compiled = "torch.compile (inductor)" if train_cfg.get("compile") else "eager"
+    return f"{device}, {precision}, {compiled}, {torch.get_num_threads()} threads"
 
 
 def seed_everything(seed: int) -> None:

@@ -73,11 +73,16 @@ def test_report_pools_seeds_exactly():
     row = next(line for line in text.splitlines() if line.startswith("| hopper-medium-expert"))
     cp2, dd20, bc = (np.mean([a.mean() for a in episodes[k]])
                      for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None)))
-    assert f"| {cp2 - dd20:+.1f} | {cp2 - bc:+.1f} |" in row and "| 0,1 | 9000 / 6000 |" in row and "111.8 / 107.5 / 52.5" in row
-    assert "D4RL-style" in text
     gaps = [np.mean(episodes[("consistency", 2)][s]) - np.mean(episodes[("decision_diffuser", 20)][s]) for s in (0, 1)]
+    se = np.std(gaps, ddof=1) / np.sqrt(2)  # two training seeds: the standard error over the seeds' gaps
+    assert f"| {cp2 - dd20:+.1f} ± {se:.1f} | {cp2 - bc:+.1f} |" in row
+    assert "| 0,1 | 9000 / 6000 | 2.2% |" in row and "111.8 / 107.5 / 52.5" in row  # 9000 x 256 / (2e5 x 512)
+    assert "D4RL-style" in text
     assert (f"hopper-medium-expert, CP2 − DD20 per training seed: seed 0 {gaps[0]:+.1f}, seed 1 {gaps[1]:+.1f}; "
             f"over the 2 seeds {np.mean(gaps):+.1f} ± {np.std(gaps, ddof=1):.1f}") in text
+    one_seed = [e for e in payload["entries"] if e["seeds"] == [0]]  # one seed: the episodes' standard error
+    cp, dd = episodes[("consistency", 2)][0], episodes[("decision_diffuser", 20)][0]
+    assert report.gap_standard_error(one_seed) == pytest.approx(np.sqrt(cp.var() / 20 + dd.var() / 20))
 
 
 def test_report_rewrites_only_its_block(tmp_path):
@@ -149,6 +154,45 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     again = json.loads(out.read_text())["entries"]
     assert [(e["planner"], e["steps"], e["normalized_score_mean"]) for e in again] == [
         (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]]
+
+
+def test_plateau_rule_against_its_standard_error():
+    scores = _load("scores")
+
+    def point(mean, std, episodes=25):
+        return {"step": 0, "normalized_score_mean": mean, "normalized_score_std": std, "episodes": episodes}
+
+    # s.e. of the difference: sqrt(2 * 10^2 / 25) = 2.83
+    assert not scores.plateaued([point(50, 10)])  # one point: no rise measured yet
+    assert not scores.plateaued([point(50, 10), point(53, 10)])  # rose by 3 > 2.83
+    assert scores.plateaued([point(50, 10), point(52.8, 10)])
+    assert scores.plateaued([point(50, 10), point(40, 10)])  # fell
+    assert scores.plateaued([point(10, 1), point(90, 1), point(90.2, 1)])  # only the last two count
+    assert not scores.plateaued([point(50, 10), {"step": 1}])  # an unscored point is not a measurement
+
+
+def test_train_in_chunks_stops_on_plateau(tmp_path):
+    """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap."""
+    scores = _load("scores")
+    trainer = ("import sys; from torchrl_cplan.checkpoint import save_checkpoint; "
+               "step = int(sys.argv[1].split('=')[1]); "
+               f"save_checkpoint({str(tmp_path / 'ckpt' / 'checkpoint.pt')!r}, {{'training': {{'step': step}}}})")
+    (tmp_path / "ckpt").mkdir()
+    by_step = {1: 10.0, 2: 30.0, 3: 30.5, 4: 60.0}
+
+    def score(kept, k):
+        return {"normalized_score_mean": by_step[k], "normalized_score_std": 1.0, "episodes": 4}
+
+    def chunks(until_plateau, name):
+        ckpt = tmp_path / name / "checkpoint.pt"
+        ckpt.parent.mkdir()
+        cmd = [sys.executable, "-c", trainer.replace(str(tmp_path / "ckpt"), str(ckpt.parent))]
+        return scores.train_in_chunks("t", cmd, ckpt, 1, 4, tmp_path / f"{name}.json", score, 4,
+                                      tmp_path / f"{name}.log", until_plateau)
+
+    assert [c["step"] for c in chunks(True, "a")] == [1, 2, 3]  # 30 -> 30.5 is within sqrt(2 / 4) = 0.71
+    assert [c["step"] for c in chunks(False, "b")] == [1, 2, 3, 4]
+    assert not (tmp_path / "a" / "step4.pt").exists()
 
 
 def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
