@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 import utils
 from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
-from torchrl_cplan.data import normalized_score
+from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.provenance import results_header, write_json
 
 
@@ -94,7 +94,9 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                              "observation": rollout["observation"][0].cpu().numpy()}
     returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
         else np.asarray(returns)
-    scores = np.asarray(normalized_score(checkpoint["dataset"]["task"], returns))
+    task = checkpoint["dataset"].get("task")
+    references = find_reference_scores(task, checkpoint["dataset"].get("reference_scores"))
+    scores = None if references is None else np.asarray(normalized_score(task, returns, references))
     return {
         "method": method,
         "num_steps": int(num_steps),
@@ -104,9 +106,11 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         **sampler_options,
         "episodes": int(len(returns)),
         "seeds": [int(s) for s in ev.seeds],
-        "normalized_score_mean": float(scores.mean()),
-        "normalized_score_std": float(scores.std()),
+        "reference_scores": None if references is None else list(references),
+        "normalized_score_mean": None if scores is None else float(scores.mean()),
+        "normalized_score_std": None if scores is None else float(scores.std()),
         "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
         "returns": returns.tolist(),
         "success_rate": float(np.mean(successes)),
         "ms_per_action_median": 1000.0 * statistics.median(policy.times),
@@ -147,15 +151,17 @@ def plot(results: list[dict], path: Path, task: str) -> None:
 
     fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 3.8))
     names = {"cp": "consistency planner (student)", "dd": "Decision Diffuser (teacher, Heun)"}
+    normalised = all(r["normalized_score_mean"] is not None for r in results)
+    score_key = "normalized_score" if normalised else "return"
     for method, marker in (("cp", "o"), ("dd", "s")):
         rows = sorted((r for r in results if r["method"] == method), key=lambda r: r["num_steps"])
         if not rows:
             continue
         n = [r["num_steps"] for r in rows]
-        ax_score.errorbar(n, [r["normalized_score_mean"] for r in rows], yerr=[r["normalized_score_std"] for r in rows],
+        ax_score.errorbar(n, [r[f"{score_key}_mean"] for r in rows], yerr=[r[f"{score_key}_std"] for r in rows],
                           marker=marker, capsize=3, label=names[method])
         ax_time.plot(n, [r["ms_per_action_median"] for r in rows], marker=marker, label=names[method])
-    for ax, label in ((ax_score, "normalised score"), (ax_time, "ms per action (median)")):
+    for ax, label in ((ax_score, "normalised score" if normalised else "return"), (ax_time, "ms per action (median)")):
         ax.set_xscale("log", base=2)
         ax.set_xlabel("N (sampling steps)")
         ax.set_ylabel(label)
@@ -221,15 +227,20 @@ def run(cfg: DictConfig) -> dict:
         result = evaluate_planner(cfg, checkpoint, method, n, ctx.device)
         results.append(result)
         prefix = "eval" if not cfg.eval.compare else f"eval/{method}"
+        scored = {} if result["normalized_score_mean"] is None else {
+            f"{prefix}/normalized_score": result["normalized_score_mean"]}
         utils.log_metrics(logger, {
-            f"{prefix}/normalized_score": result["normalized_score_mean"], f"{prefix}/return": result["return_mean"],
-            f"{prefix}/success_rate": result["success_rate"],
+            **scored, f"{prefix}/return": result["return_mean"], f"{prefix}/success_rate": result["success_rate"],
             ("time" if not cfg.eval.compare else f"time/{method}") + "/ms_per_action": result["ms_per_action_median"],
             f"{prefix}/env_steps_per_second": result["env_steps_per_second"],
         }, step=n)
     out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     task = checkpoint["dataset"].get("task") or checkpoint["dataset"]["id"]
+    scores_note = (f"normalised with reference returns {results[0]['reference_scores']}"
+                   if results[0]["reference_scores"] is not None else
+                   f"no reference scores are known for task {task!r}: returns only (set env.reference_scores: "
+                   f"[min, max] in the env yaml before training to normalise)")
     files = {}
     if cfg.eval.plot:
         files["plot"] = str(out.with_name(out.stem + "_vs_N.png"))
@@ -249,6 +260,7 @@ def run(cfg: DictConfig) -> dict:
         "task": task,
         "dataset": checkpoint["dataset"]["id"],
         "note": "Scores on locally generated D4RL-style data; not published D4RL numbers.",
+        "scores": scores_note,
         "device": str(ctx.device),
         "files": files,
         "results": [{k: v for k, v in r.items() if not k.startswith("_")} for r in results],
@@ -261,11 +273,15 @@ def run(cfg: DictConfig) -> dict:
 def format_table(summary: dict) -> str:
     """The results as a plain-text table (planner, N, ms per action, normalised score, success)."""
     names = {"cp": "consistency (CP)", "dd": "Decision Diffuser (DD)"}
-    lines = [f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {'score':>14s} {'success':>8s}"]
+    normalised = all(r["normalized_score_mean"] is not None for r in summary["results"])
+    key, head = ("normalized_score", "score") if normalised else ("return", "return")
+    lines = [f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {head:>14s} {'success':>8s}"]
     for r in summary["results"]:
         lines.append(f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
-                     f"{r['normalized_score_mean']:7.1f} ± {r['normalized_score_std']:4.1f} "
+                     f"{r[key + '_mean']:7.1f} ± {r[key + '_std']:4.1f} "
                      f"{100 * r['success_rate']:7.0f}%")
+    if not normalised:
+        lines.append(summary["scores"])
     return "\n".join(lines)
 
 

@@ -122,7 +122,12 @@ def dataset_section(env_cfg: Mapping, data: OfflineDataset) -> dict:
         "num_steps": len(data),
         "num_episodes": data.num_episodes,
         "env": {"gym_id": env_cfg.get("gym_id"), "gym_kwargs": dict(env_cfg.get("gym_kwargs") or {})},
+        "reference_scores": _as_list(env_cfg.get("reference_scores")),
     }
+
+
+def _as_list(value):
+    return None if value is None else [float(v) for v in value]
 
 
 def make_window_buffer(data: OfflineDataset, *, history_length: int, horizon: int, batch_size: int, gamma: float,

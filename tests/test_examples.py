@@ -375,6 +375,60 @@ def test_consistency_check_script(teacher_checkpoint, student_checkpoint, tmp_pa
     assert bad.returncode != 0 and "--labels: 2 names for 1 students" in bad.stderr
 
 
+def _own_minari_dataset(root, dataset_id="user/invertedpendulum/random-v0", steps=600):
+    """What a user does for a new environment: record episodes with Minari itself (no package code)."""
+    import gymnasium as gym
+    import minari
+    import numpy as np
+    from minari.data_collector import EpisodeBuffer
+
+    env, rng, buffers, total = gym.make("InvertedPendulum-v5"), np.random.default_rng(0), [], 0
+    while total < steps:
+        obs, _ = env.reset(seed=len(buffers))
+        o, a, r, te, tr = [obs], [], [], [], []
+        for t in range(50):
+            act = rng.uniform(-1, 1, size=1).astype(np.float32)
+            obs, rew, term, trunc, _ = env.step(act)
+            o.append(obs), a.append(act), r.append(rew), te.append(term), tr.append(trunc or t == 49)
+            if term or tr[-1]:
+                break
+        buffers.append(EpisodeBuffer(id=len(buffers), observations=np.asarray(o), actions=np.asarray(a),
+                                     rewards=np.asarray(r), terminations=np.asarray(te), truncations=np.asarray(tr)))
+        total += len(r)
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        minari.create_dataset_from_buffers(dataset_id, buffers, env=env, eval_env=env.spec,
+                                          algorithm_name="uniform random")
+    finally:
+        os.environ.pop("MINARI_DATASETS_PATH") if old is None else os.environ.__setitem__("MINARI_DATASETS_PATH", old)
+    return dataset_id
+
+
+@pytest.mark.parametrize("task, references", [("null", "null"), ("inverted-pendulum", "[0.0,10.0]")])
+def test_a_task_of_the_users_own(task, references, tmp_path):
+    """A new environment needs no package code: a Minari dataset, env overrides (or a yaml), optional references.
+    Evaluation writes the returns either way, and normalised scores only where references are known."""
+    dataset_id = _own_minari_dataset(tmp_path / "datasets")
+    env = ["env=hopper-medium", "env.name=pendulum", f"env.dataset_id={dataset_id}", f"env.task={task}",
+           "env.gym_id=InvertedPendulum-v5", "env.max_episode_steps=20", f"env.reference_scores={references}",
+           f"env.datasets_root={tmp_path / 'datasets'}", f"env.cache_root={tmp_path / 'cache'}"]
+    run_example("train_teacher.py", [*env, *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}", "train.steps=3"])
+    proc = run_example("evaluate.py", [f"checkpoint={tmp_path / 't' / 'checkpoint.pt'}", f"run_dir={tmp_path / 'e'}",
+                                       "planner=dd", "planner.num_steps=2", "eval.episodes=2", "eval.num_envs=2",
+                                       *COMMON])
+    summary = json.loads((tmp_path / "e" / "results.json").read_text())
+    (result,) = summary["results"]
+    assert len(result["returns"]) == 2 and result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
+    if references == "null":
+        assert result["normalized_score_mean"] is None and result["reference_scores"] is None
+        assert f"no reference scores are known for task {dataset_id!r}" in summary["scores"]  # named by its data
+        assert summary["scores"] in proc.stdout and "return" in proc.stdout.splitlines()[0]
+    else:
+        assert result["reference_scores"] == [0.0, 10.0]
+        assert result["normalized_score_mean"] == pytest.approx(10 * result["return_mean"])
+
+
 @pytest.fixture(scope="session")
 def cheetah_checkpoints(tmp_path_factory):
     """A tiny teacher and student on 3,000 steps of HalfCheetah-v5 random data (no behaviour policy needed)."""

@@ -2,7 +2,7 @@
 from torchrl_cplan.data.normalizer import Normalizer
 from torchrl_cplan.data.dataset import OfflineDataset, load_dataset
 from torchrl_cplan.data.windows import make_transition_buffer, make_window_buffer, return_to_go
-from torchrl_cplan.data.scores import REFERENCE_SCORES, normalized_score, reference_scores
+from torchrl_cplan.data.scores import REFERENCE_SCORES, find_reference_scores, normalized_score, reference_scores
 from torchrl_cplan.data.generation import RECIPES, get_recipe, make_dataset
 
 __all__ = [
@@ -10,6 +10,7 @@ __all__ = [
     "OfflineDataset",
     "REFERENCE_SCORES",
     "RECIPES",
+    "find_reference_scores",
     "get_recipe",
     "load_dataset",
     "make_dataset",

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["D4RL_MAZE2D_REFERENCE_SCORES", "REFERENCE_SCORES", "normalized_score", "reference_scores",
-           "reference_source", "resolve_task"]
+__all__ = ["D4RL_MAZE2D_REFERENCE_SCORES", "REFERENCE_SCORES", "find_reference_scores", "normalized_score",
+           "reference_scores", "reference_source", "resolve_task"]
 
 REFERENCE_SCORES: dict[str, tuple[float, float]] = {
     "hopper": (-20.272305, 3234.3),
@@ -70,6 +70,35 @@ def reference_scores(task: str) -> tuple[float, float]:
     return REFERENCE_SCORES[resolve_task(task)]
 
 
+def find_reference_scores(task: str | None, references=None) -> tuple[float, float] | None:
+    """``(min, max)`` for a task of any kind: ``references`` when given (an env yaml's ``reference_scores``), else
+    the package's table (:data:`REFERENCE_SCORES`), else ``None`` (a task with no known references: report returns).
+
+    Raises:
+        ValueError: ``references`` is not two finite numbers with ``min < max``.
+
+    Examples:
+        >>> find_reference_scores("hopper-medium"), find_reference_scores("ant", [-60.0, 4000.0])
+        ((-20.272305, 3234.3), (-60.0, 4000.0))
+        >>> find_reference_scores("ant") is None and find_reference_scores(None) is None
+        True
+    """
+    if references is not None:
+        try:
+            lo, hi = (float(v) for v in references)
+        except (TypeError, ValueError):
+            raise ValueError(f"reference_scores must be two numbers [min, max], found {references!r}.") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"reference_scores must be finite with min < max, found [{lo}, {hi}].")
+        return lo, hi
+    if task is None:
+        return None
+    try:
+        return reference_scores(str(task))
+    except KeyError:
+        return None
+
+
 def reference_source(task: str) -> str:
     """Where the references of a task come from, in words."""
     key = resolve_task(task)
@@ -79,12 +108,13 @@ def reference_source(task: str) -> str:
     return "D4RL (Fu et al. 2020) reference returns"
 
 
-def normalized_score(task: str, returns):
+def normalized_score(task: str, returns, references=None):
     """D4RL-style normalised score ``100 * (R - min) / (max - min)``.
 
     Args:
         task: task, recipe or dataset id (``"hopper"``, ``"hopper-medium"``, ``"cplan/pointmaze/umaze-v0"``).
         returns: undiscounted episode return(s), a float or an array of any shape.
+        references: ``(min, max)`` to use instead of the package's table (a task of the user's own).
 
     Returns:
         The score(s), same shape as ``returns`` (a float for a scalar input).
@@ -98,6 +128,6 @@ def normalized_score(task: str, returns):
         >>> normalized_score("walker2d", [1.629008, 4592.3]).tolist()
         [0.0, 100.0]
     """
-    lo, hi = reference_scores(task)
+    lo, hi = reference_scores(task) if references is None else find_reference_scores(task, references)
     scores = 100.0 * (np.asarray(returns, dtype=np.float64) - lo) / (hi - lo)
     return float(scores) if scores.ndim == 0 else scores

@@ -8,3 +8,4 @@ cache_root: null
 gym_id: Hopper-v5
 gym_kwargs: {}
 max_episode_steps: 1000
+reference_scores: null  # [min, max] returns to normalise scores by; null: the package's table

@@ -9,3 +9,4 @@ cache_root: null      # converted-data cache; null: $TORCHRL_CPLAN_CACHE or ~/.c
 gym_id: PointMaze_UMaze-v3
 gym_kwargs: {continuing_task: true, reset_target: false, reward_type: sparse}
 max_episode_steps: 300
+reference_scores: null  # [min, max] returns to normalise scores by; null: the package's table
