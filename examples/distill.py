@@ -94,6 +94,7 @@ def train(cfg: DictConfig) -> str:
         return {
             **{key: source[key] for key in ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics")},
             "student": ema.module.state_dict(),
+            "guidance_range": [float(loss_cfg.guidance_scale_min), float(loss_cfg.guidance_scale_max)],
             "dataset": {**source["dataset"], "teacher_checkpoint": str(cfg.teacher_checkpoint)},
             "config": utils.resolved_config(cfg),
             "training": utils.training_state(

@@ -263,6 +263,65 @@ class TestTrajectoryPlanner:
         with pytest.raises(ValueError, match="target_return"):
             make_planner("cp", target_return=-0.1)
 
+    def test_step_count_input(self):
+        """Integral floats are cast (``env.reset().float()``); other counts raise naming the key and the shape."""
+        planner = make_planner("cp", seed=0)
+        history = torch.randn(2, (C + 1) * OBS)
+
+        def act(step_count):
+            planner.set_seed(0)
+            return planner(TensorDict({"observation_history": history, "step_count": step_count}, [2]))["action"]
+
+        expected = act(torch.tensor([[1], [C + 3]]))
+        torch.testing.assert_close(act(torch.tensor([[1.0], [C + 3.0]])), expected, rtol=0, atol=0)
+        with pytest.raises(ValueError, match="'step_count' must hold whole step counts"):
+            act(torch.tensor([[1.5], [2.0]]))
+        with pytest.raises(ValueError, match=r"'step_count' must have shape \[\*B, 1\].*found \[2, 3\]"):
+            act(torch.zeros(2, 3, dtype=torch.long))
+        with pytest.raises(ValueError, match="'step_count' must be >= 0"):
+            act(torch.tensor([[1], [-2]]))
+
+    def test_guidance_scale_outside_the_distilled_range(self, tmp_path):
+        cfg, teacher, student, h, normalizer = make_parts()
+        student.guidance_range = (0.0, 1.0)
+        history = torch.randn(2, (C + 1) * OBS)
+
+        def call(planner, w):
+            return planner(TensorDict({"observation_history": history, "guidance_scale": torch.full((2,), w)}, [2]))
+
+        planner = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H)
+        call(planner, 0.5)  # inside: nothing
+        with pytest.warns(UserWarning, match=r"outside \[0.0, 1.0\], the range the student was distilled for"):
+            call(planner, -0.5)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            call(planner, -0.5)  # warned once
+            call(TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H,
+                                               guidance_check="off"), 3.0)
+        strict = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H,
+                                               guidance_check="raise")
+        with pytest.raises(ValueError, match="outside"):
+            call(strict, 1.5)
+        with pytest.raises(ValueError, match="outside"):
+            TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, guidance_scale=2.0,
+                                          guidance_check="raise")
+        with pytest.raises(ValueError, match="'guidance_scale' .*is NaN"):
+            call(planner, float("nan"))
+        with pytest.raises(ValueError, match="guidance_scale .*is NaN"):
+            make_planner("dd", guidance_scale=float("nan"))
+        # the checkpoint carries the range: its own section, else the distillation config of older files
+        common = {"model": cfg, "student": student.state_dict(), "inverse_dynamics": h.state_dict(),
+                  "normalizer": normalizer.state_dict()}
+        path = save_checkpoint(tmp_path / "a.pt", {**common, "guidance_range": [0.0, 2.0]})
+        assert TrajectoryPlanner.from_checkpoint(path, "cp").denoiser.guidance_range == (0.0, 2.0)
+        path = save_checkpoint(tmp_path / "b.pt", {**common, "config": {"loss": {"guidance_scale_min": 0.0,
+                                                                                   "guidance_scale_max": 1.0}}})
+        assert TrajectoryPlanner.from_checkpoint(path, "cp").denoiser.guidance_range == (0.0, 1.0)
+        assert TrajectoryPlanner.from_checkpoint(save_checkpoint(tmp_path / "c.pt", common), "cp").denoiser \
+            .guidance_range is None
+
     def test_unbatched_and_device_argument(self):
         planner = make_planner("dd", num_steps=2, device="cpu", return_plan=True)
         td = planner(TensorDict({"observation_history": torch.randn((C + 1) * OBS)}, []))

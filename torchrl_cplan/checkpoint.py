@@ -8,6 +8,7 @@ Layout of the dictionary written by :func:`save_checkpoint` (``format = "torchrl
     teacher           EDMPrecond state_dict used for sampling (the EMA weights)
     inverse_dynamics  InverseDynamics state_dict used for acting (the EMA weights)
     student           ConsistencyPrecond state_dict used for sampling (optional, after distillation)
+    guidance_range    [w_min, w_max] the student was distilled for (with student)
     dataset           where the data came from (id, task, ...)
     config            the resolved training configuration
     training          what a trainer needs to resume exactly (raw weights, optimisers, step, RNG states)
@@ -89,6 +90,17 @@ def build_inverse_dynamics(cfg: dict) -> InverseDynamics:
         cfg["obs_dim"], cfg["action_dim"], hidden_sizes=h["hidden_sizes"],
         action_low=torch.tensor(h["action_low"]), action_high=torch.tensor(h["action_high"]),
     )
+
+
+def distilled_guidance_range(checkpoint: dict) -> tuple[float, float] | None:
+    """The student's ``(w_min, w_max)``: the ``guidance_range`` section, else the distillation config's loss
+    (checkpoints written before the section), else ``None``."""
+    if checkpoint.get("guidance_range") is not None:
+        return tuple(float(w) for w in checkpoint["guidance_range"])
+    loss = (checkpoint.get("config") or {}).get("loss") or {}
+    if "guidance_scale_min" in loss and "guidance_scale_max" in loss:
+        return float(loss["guidance_scale_min"]), float(loss["guidance_scale_max"])
+    return None
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:

@@ -139,6 +139,8 @@ class ConsistencyPrecond(_Preconditioned):
         sigma_data: the data standard deviation.
         sigma_min: eps, the boundary time.
         sigma_max: T, the largest time.
+        guidance_range: ``(w_min, w_max)``, the guidance scales the student was distilled for (``None``: unknown);
+            a planner warns or refuses outside it (``TrajectoryPlanner(guidance_check=...)``).
 
     Examples:
         >>> from torchrl_cplan.modules import TemporalUnet
@@ -148,6 +150,16 @@ class ConsistencyPrecond(_Preconditioned):
         True
     """
 
+
+    def __init__(self, model: nn.Module, sigma_data: float = 0.5, sigma_min: float = 0.002, sigma_max: float = 80.0,
+                 guidance_range: tuple[float, float] | None = None):
+        super().__init__(model, sigma_data, sigma_min, sigma_max)
+        if guidance_range is not None:
+            lo, hi = (float(w) for w in guidance_range)
+            if not lo <= hi:
+                raise ValueError(f"guidance_range must be (w_min, w_max) with w_min <= w_max, found {guidance_range}.")
+            guidance_range = (lo, hi)
+        self.guidance_range = guidance_range
 
     @classmethod
     def from_teacher(cls, teacher: EDMPrecond) -> "ConsistencyPrecond":

@@ -20,6 +20,7 @@ every network call and after the last step; optionally (maze tasks) the goal is 
 from __future__ import annotations
 
 import copy
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -58,6 +59,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         goal_dims: which state dimensions the goal sets in the last plan row (default: the first ``goal_dim``);
             the other dimensions of that row are set to 0 in environment units (Diffuser's maze2d: zero velocity).
         return_plan: also write the plan.
+        guidance_check: what a guidance scale outside the student's distilled range (``denoiser.guidance_range``,
+            e.g. ``(0, 1)``) does: ``"warn"`` (once), ``"raise"`` or ``"off"``. A NaN one always raises.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it).
         device: where the networks and the generator live.
 
@@ -94,10 +97,13 @@ class TrajectoryPlanner(TensorDictModuleBase):
         goal_key: NestedKey | None = None,
         goal_dims: Sequence[int] | None = None,
         return_plan: bool = False,
+        guidance_check: str = "warn",
         seed: int | None = None,
         device: torch.device | str | None = None,
     ):
         super().__init__()
+        if guidance_check not in ("warn", "raise", "off"):
+            raise ValueError(f"guidance_check must be 'warn', 'raise' or 'off', found {guidance_check!r}.")
         if horizon < 2 or history_length < 0:
             raise ValueError(f"Need horizon >= 2 and history_length >= 0, found {horizon} and {history_length}.")
         obs_dim = getattr(denoiser, "obs_dim", None)
@@ -111,6 +117,9 @@ class TrajectoryPlanner(TensorDictModuleBase):
         self.obs_dim, self.action_dim = int(obs_dim), int(inverse_dynamics.action_dim)
         self.horizon, self.history_length = int(horizon), int(history_length)
         self.target_return, self.guidance_scale = float(target_return), float(guidance_scale)
+        self.guidance_check = guidance_check
+        self._warned_guidance = False
+        self._check_guidance_scale(torch.as_tensor(self.guidance_scale), "guidance_scale")
         self.action_spec = action_spec
         self._set_action_bounds(action_spec)
         self.observation_key, self.history_key, self.action_key = observation_key, history_key, action_key
@@ -182,6 +191,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
             build_inverse_dynamics,
             build_student,
             build_teacher,
+            distilled_guidance_range,
             load_checkpoint,
             load_state,
         )
@@ -194,6 +204,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         cfg = ckpt["model"]
         denoiser = build_student(cfg) if method == "cp" else build_teacher(cfg)
         load_state(denoiser, ckpt[network], network, path)
+        if method == "cp":
+            denoiser.guidance_range = distilled_guidance_range(ckpt)
         inverse_dynamics = build_inverse_dynamics(cfg)
         load_state(inverse_dynamics, ckpt["inverse_dynamics"], "inverse_dynamics", path)
         normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
@@ -272,6 +284,24 @@ class TrajectoryPlanner(TensorDictModuleBase):
         return self
 
     # ---------------------------------------------------------------- forward
+    def _check_guidance_scale(self, value: torch.Tensor, name: str) -> None:
+        """NaN raises; outside the student's distilled ``guidance_range`` warns once, raises or passes."""
+        if bool(torch.isnan(value).any()):
+            raise ValueError(f"{name} (the guidance scale w) is NaN: {value.flatten()[:8].tolist()}.")
+        w_range = getattr(self.denoiser, "guidance_range", None)
+        if w_range is None or self.guidance_check == "off":
+            return
+        lo, hi = w_range
+        if bool(((value >= lo) & (value <= hi)).all()):
+            return
+        message = (f"{name} {value.flatten()[:8].tolist()} lies outside [{lo}, {hi}], the range the student was "
+                   f"distilled for: its plans there are extrapolation (guidance_check='off' silences this).")
+        if self.guidance_check == "raise":
+            raise ValueError(message)
+        if not self._warned_guidance:
+            warnings.warn(message, stacklevel=3)
+            self._warned_guidance = True
+
     @staticmethod
     def _check_target_return(value: torch.Tensor, name: str) -> None:
         if not bool(((value >= 0) & (value <= 1)).all()):
@@ -296,11 +326,28 @@ class TrajectoryPlanner(TensorDictModuleBase):
         step_count = tensordict.get(self.step_count_key, default=None)
         if step_count is None:
             return history
-        step_count = step_count.to(history.device).reshape(-1)
+        step_count = self._check_step_count(step_count, history.shape[0]).to(history.device)
         rows = torch.arange(self.history_length + 1, device=history.device)
         index = torch.maximum(rows, (self.history_length - step_count).clamp(min=0)[:, None])
         index = index.clamp(max=self.history_length)
         return history.gather(-2, index[:, :, None].expand_as(history))
+
+    def _check_step_count(self, step_count: torch.Tensor, batch: int) -> torch.Tensor:
+        """``step_count`` as ``[B]`` int64: integral floats are cast, anything else raises naming the key."""
+        name = f"{self.step_count_key!r}"
+        if step_count.numel() != batch or (step_count.ndim and step_count.shape[-1] not in (1, batch)):
+            raise ValueError(f"{name} must have shape [*B, 1] with one count per environment ({batch} in all), "
+                             f"found {list(step_count.shape)}.")
+        step_count = step_count.reshape(-1)
+        if step_count.is_floating_point():
+            if not bool((torch.isfinite(step_count) & (step_count == step_count.round())).all()):
+                raise ValueError(f"{name} must hold whole step counts, found {step_count[:8].tolist()}.")
+            step_count = step_count.long()
+        elif step_count.dtype == torch.bool or step_count.is_complex():
+            raise ValueError(f"{name} must be an integer tensor, found dtype {step_count.dtype}.")
+        if bool((step_count < 0).any()):
+            raise ValueError(f"{name} must be >= 0, found {step_count[:8].tolist()}.")
+        return step_count.long()
 
     def _per_call(self, tensordict: TensorDictBase, key: NestedKey, default: float, batch: int) -> torch.Tensor:
         value = tensordict.get(key, default=None)
@@ -322,6 +369,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         target_return = self._per_call(tensordict, self.target_return_key, self.target_return, batch)
         self._check_target_return(target_return, f"{self.target_return_key!r}")
         guidance_scale = self._per_call(tensordict, self.guidance_scale_key, self.guidance_scale, batch)
+        if self.guidance_scale_key in tensordict.keys(include_nested=True):
+            self._check_guidance_scale(guidance_scale, f"{self.guidance_scale_key!r}")
 
         goal_row = None
         if self.goal_key is not None:
