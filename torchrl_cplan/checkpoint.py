@@ -12,11 +12,13 @@ Layout of the dictionary written by :func:`save_checkpoint` (``format = "torchrl
     dataset           where the data came from (id, task, ...)
     config            the resolved training configuration
     training          what a trainer needs to resume exactly (raw weights, optimisers, step, RNG states)
+    digests           SHA-256 of each section's tensors, checked by :func:`load_checkpoint`
 
 Writes are atomic: a temporary file in the same folder, flushed, then renamed over the target.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -104,8 +106,34 @@ def distilled_guidance_range(checkpoint: dict) -> tuple[float, float] | None:
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Writes ``payload`` (plus ``format``) to ``path`` atomically; an existing file is replaced only when done."""
-    return atomic_torch_save(path, {"format": FORMAT, **payload})
+    """Writes ``payload`` (plus ``format`` and a ``digests`` section: the SHA-256 of every section's tensors) to
+    ``path`` atomically; an existing file is replaced only when done."""
+    payload = {key: value for key, value in payload.items() if key not in ("format", "digests")}
+    digests = {key: digest for key, value in payload.items() if (digest := tensor_digest(value)) is not None}
+    return atomic_torch_save(path, {"format": FORMAT, **payload, "digests": digests})
+
+
+def tensor_digest(value: Any) -> str | None:
+    """SHA-256 over every tensor in a nested dict / list / tuple (paths, dtypes, shapes and bytes, in order);
+    ``None`` when it holds no tensor."""
+    sha, found = hashlib.sha256(), False
+
+    def visit(obj: Any, where: str) -> None:
+        nonlocal found
+        if isinstance(obj, torch.Tensor):
+            found = True
+            data = obj.detach().cpu().contiguous()
+            sha.update(f"{where}|{data.dtype}|{tuple(data.shape)}|".encode())
+            sha.update(data.reshape(-1).view(torch.uint8).numpy().tobytes() if data.numel() else b"")
+        elif isinstance(obj, dict):
+            for key in obj:
+                visit(obj[key], f"{where}/{key}")
+        elif isinstance(obj, (list, tuple)):
+            for i, item in enumerate(obj):
+                visit(item, f"{where}[{i}]")
+
+    visit(value, "")
+    return sha.hexdigest() if found else None
 
 
 def atomic_torch_save(path: str | os.PathLike, obj: Any) -> Path:
@@ -129,6 +157,10 @@ def load_checkpoint(
     missing = [key for key in require if key not in payload]
     if missing:
         raise ValueError(f"Checkpoint {str(path)!r} lacks the section(s) {missing}; found {sorted(payload)}.")
+    for key, expected in (payload.get("digests") or {}).items():  # files written before digests have none
+        if tensor_digest(payload.get(key)) != expected:
+            raise ValueError(f"Checkpoint {str(path)!r} is corrupt: the tensors of its {key!r} section do not match "
+                             f"the digest written with them (the file changed after it was saved).")
     return payload
 
 
