@@ -160,6 +160,29 @@ class TestLoadDataset:
         with pytest.raises(ValueError, match="episode_1/rewards"):
             load_dataset("test/box-v0")
 
+    def test_metadata_claiming_more_episodes_names_the_files(self, paths):
+        import json
+
+        write_synthetic_minari("test/box-v0", [30, 20], obs_dim=3)
+        meta_path = _h5("test/box-v0").with_name("metadata.json")
+        meta = json.loads(meta_path.read_text())
+        meta["total_episodes"] = 11
+        meta_path.write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=r"main_data.hdf5 has no readable key /episode_2, but .*metadata.json "
+                                             r"claims total_episodes=11"):
+            load_dataset("test/box-v0")
+
+    @pytest.mark.parametrize("key", ["observations", "actions", "rewards"])
+    def test_non_finite_values_name_the_episode_and_key(self, paths, key):
+        write_synthetic_minari("test/box-v0", [30, 20], obs_dim=3)
+        with h5py.File(_h5("test/box-v0"), "a") as f:
+            values = f[f"episode_1/{key}"][()]
+            values[4] = np.nan
+            del f[f"episode_1/{key}"]
+            f[f"episode_1/{key}"] = values
+        with pytest.raises(ValueError, match=rf"main_data.hdf5:/episode_1/{key}[/a-z]*: \d+ non-finite .* at step 4"):
+            load_dataset("test/box-v0")
+
     def test_interrupted_conversion_leaves_nothing(self, paths, monkeypatch):
         write_synthetic_minari("test/box-v0", [300, 200], obs_dim=3)
 

@@ -142,7 +142,7 @@ def _episodes_h5py(data_path: Path, total_episodes: int):
         # h5py's low-level API: about 3x less overhead per dataset than ``group[key][()]`` (many short episodes)
         try:
             node = h5py.h5o.open(group_id, key.encode())
-        except (KeyError, OSError, RuntimeError) as err:
+        except (KeyError, OSError, RuntimeError, ValueError) as err:
             raise ValueError(f"Minari HDF5 file {file_path} has no readable key {where}/{key}: {err}") from err
         try:
             if isinstance(node, h5py.h5g.GroupID):
@@ -158,8 +158,11 @@ def _episodes_h5py(data_path: Path, total_episodes: int):
             name = f"/episode_{i}"
             try:
                 group_id = h5py.h5g.open(handle.id, name.encode())
-            except (KeyError, OSError, RuntimeError) as err:
-                raise ValueError(f"Minari HDF5 file {file_path} has no readable key {name}: {err}") from err
+            except (KeyError, OSError, RuntimeError, ValueError) as err:
+                raise ValueError(
+                    f"Minari HDF5 file {file_path} has no readable key {name}, but {data_path / _METADATA_FILE} "
+                    f"claims total_episodes={total_episodes} (a truncated file or a wrong metadata.json): {err}"
+                ) from err
             episode = {"id": i, "where": f"{file_path}:{name}"}
             for key in ("observations", "actions", "rewards", "terminations", "truncations"):
                 episode[key] = read(group_id, key, name)
@@ -230,6 +233,13 @@ def read_minari_steps(data_path: Path, expected_obs_dim: int | None = None) -> t
         if length == 0:
             warnings.warn(f"{where}: empty episode skipped.", stacklevel=2)
             continue
+        for key, value in [*((f"observations/{k}", v) for k, v in obs.items()), ("actions", action),
+                           ("rewards", ep["rewards"])]:
+            finite = np.isfinite(np.asarray(value, dtype=np.float64))
+            if not finite.all():
+                row = int(np.argwhere(~finite)[0][0])
+                raise ValueError(f"{where}/{key}: {int((~finite).sum())} non-finite value(s) (NaN or inf), the "
+                                 f"first at step {row}; clean or drop this episode.")
         for key, value in obs.items():
             chunks.setdefault(key, []).append(value[:-1])
             chunks.setdefault("next_" + key, []).append(value[1:])
