@@ -12,7 +12,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP
 from torchrl.objectives import BCLoss
-from tqdm import tqdm
+
+from torchrl_cplan.progress import progress_bar
 
 
 class _Normalize(nn.Module):
@@ -42,7 +43,7 @@ def train_bc(transitions, normalizer, obs_dim: int, action_dim: int, steps: int,
     policy = policy.to(device)
     loss = BCLoss(actor, loss_function="mse")
     optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
-    for _ in tqdm(range(steps), desc="behaviour cloning", disable=not progress):
+    for _ in progress_bar(range(steps), desc="behaviour cloning", disable=not progress):
         batch = transitions.sample().to(device)
         batch = batch.select("observation", "action").rename_key_("observation", "observation_normalized")
         optimizer.zero_grad()

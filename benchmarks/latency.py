@@ -20,7 +20,6 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import header, write_json  # noqa: E402
@@ -28,6 +27,7 @@ from _common import header, write_json  # noqa: E402
 from torchrl_cplan import TrajectoryPlanner  # noqa: E402
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_student, build_teacher, model_config  # noqa: E402
 from torchrl_cplan.data import Normalizer  # noqa: E402
+from torchrl_cplan.progress import progress_bar  # noqa: E402
 
 NETWORKS = {"paper": dict(dim=128, dim_mults=(1, 4, 8)), "cpu": dict(dim=32, dim_mults=(1, 2, 4))}
 OBS_DIM, ACTION_DIM, HORIZON, HISTORY = 11, 3, 32, 8
@@ -93,7 +93,7 @@ def main(argv=None):
             td = TensorDict({"observation_history": torch.randn(batch, (HISTORY + 1) * OBS_DIM, device=device),
                              "step_count": torch.full((batch, 1), 50, device=device)}, [batch])
             runs = [("dd", n) for n in args.dd_steps] + [("cp", n) for n in args.cp_steps]
-            for planner_name, steps in tqdm(runs, desc=f"{net_name} network, batch {batch}"):
+            for planner_name, steps in progress_bar(runs, desc=f"{net_name} network, batch {batch}"):
                 if planner_name == "dd":
                     planner = TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=steps,
                                                                   horizon=HORIZON, history_length=HISTORY, seed=0)

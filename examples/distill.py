@@ -23,13 +23,13 @@ import torch
 from omegaconf import DictConfig
 from torch.nn.parallel import DistributedDataParallel
 from torchrl.objectives import SoftUpdate
-from tqdm.auto import tqdm
 
 import utils
 from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
+from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
 
 STAGE1_SECTIONS = ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics", "dataset", "config")
@@ -109,7 +109,7 @@ def train(cfg: DictConfig) -> str:
         restore_rng_state(resume["training"]["rng"], generators)
     params = [p for p in loss_module.parameters() if p.requires_grad]
     throughput = utils.Throughput(step)
-    bar = tqdm(total=cfg.train.steps, initial=step, desc="distill", unit="step",
+    bar = progress_bar(total=cfg.train.steps, initial=step, desc="distill", unit="step",
                disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
     with utils.StopOnSignal() as stop:
         while step < cfg.train.steps and not stop.requested:

@@ -24,13 +24,13 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig
-from tqdm.auto import tqdm
 
 import utils
 from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.provenance import results_header, write_json
+from torchrl_cplan.progress import progress_bar
 
 
 class TimedPolicy:
@@ -75,7 +75,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     rounds = math.ceil(int(ev.episodes) / num_envs)
     with utils.eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
                         max_episode_steps=ev.max_episode_steps, device=device) as env, \
-            tqdm(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
+            progress_bar(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
                  disable=not cfg.logger.progress, dynamic_ncols=True, leave=False) as bar:
         for seed in ev.seeds:
             env.set_seed(int(seed))

@@ -25,12 +25,12 @@ import hydra
 import torch
 from omegaconf import DictConfig
 from torch.nn.parallel import DistributedDataParallel
-from tqdm.auto import tqdm
 
 import utils
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss
+from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
 
 
@@ -111,7 +111,7 @@ def train(cfg: DictConfig) -> str:
         restore_rng_state(resume["training"]["rng"], generators)
     params = list(objective.parameters())
     throughput = utils.Throughput(step)
-    bar = tqdm(total=cfg.train.steps, initial=step, desc="teacher", unit="step",
+    bar = progress_bar(total=cfg.train.steps, initial=step, desc="teacher", unit="step",
                disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
     with utils.StopOnSignal() as stop:
         while step < cfg.train.steps and not stop.requested:

@@ -23,6 +23,7 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from tqdm.auto import tqdm
 
 from torchrl_cplan.data.generation._minari import AtomicDatasetWriter
+from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.data.generation.policies import BehaviorPolicy, load_behavior_policy
 from torchrl_cplan.data.scores import REFERENCE_SCORES, normalized_score
 
@@ -193,7 +194,7 @@ def generate_locomotion(
     parts_meta = []
     with AtomicDatasetWriter(dataset_id, env.observation_space, env.action_space, env.spec,
                              root=root, overwrite=overwrite) as writer:
-        bar = tqdm(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
+        bar = progress_bar(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
         for i, (policy, steps) in enumerate(policies):
             stats = RolloutStats()
             first = writer.total_episodes

@@ -28,6 +28,7 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from tqdm.auto import tqdm
 
 from torchrl_cplan.data.generation._minari import AtomicDatasetWriter
+from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.data.generation.locomotion import DISCLAIMER, GENERATOR_VERSION
 
 __all__ = ["MAZE_ENVS", "WaypointController", "evaluate_maze_policy", "generate_maze", "make_maze_env"]
@@ -250,7 +251,7 @@ def generate_maze(maze: str, dataset_id: str, n_steps: int, seed: int = 0, noise
     stats: dict = {}
     with AtomicDatasetWriter(dataset_id, env.observation_space, env.action_space, env.spec, eval_env.spec,
                              root=root, overwrite=overwrite) as writer:
-        bar = tqdm(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
+        bar = progress_bar(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
         for episode in stream_episodes(maze, n_steps, seed, noise_std, stats=stats, progress=bar):
             writer.add_episode(episode)
         bar.close()

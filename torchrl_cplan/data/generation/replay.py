@@ -24,7 +24,8 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
 from torch import nn
-from tqdm.auto import tqdm
+
+from torchrl_cplan.progress import progress_bar
 
 __all__ = ["SACReplayConfig", "episodes_from_transitions", "run_sac_until"]
 
@@ -161,7 +162,7 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
                           reset_at_each_iter=False, auto_register_policy_transforms=False)
     collector.set_seed(seed + 1000 * resumes)
     final_return, reached = (evaluations[-1][1] if evaluations else float("nan")), False
-    bar = tqdm(total=max_steps, initial=frames, desc=f"SAC {env_id}", disable=not progress, unit="step")
+    bar = progress_bar(total=max_steps, initial=frames, desc=f"SAC {env_id}", disable=not progress, unit="step")
     for batch in collector:
         batch = batch.reshape(-1)
         batch = batch[: max_steps - frames]
