@@ -29,6 +29,7 @@ import utils
 from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
+from torchrl_cplan.data.generation.maze import private_maze_files
 from torchrl_cplan.provenance import results_header, write_json
 from torchrl_cplan.progress import progress_bar
 
@@ -184,7 +185,8 @@ def draw_maze_plans(result: dict, dataset: dict, path: Path, every: int = 20) ->
     import matplotlib.pyplot as plt
 
     gym.register_envs(gymnasium_robotics)
-    env = gym.make(dataset["env"]["gym_id"])
+    with private_maze_files():
+        env = gym.make(dataset["env"]["gym_id"])
     maze = env.unwrapped.maze
     plans = result["_plans"]
     fig, ax = plt.subplots(figsize=(4.5, 4.5))

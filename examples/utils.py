@@ -336,16 +336,16 @@ def check_replicas(module: nn.Module, ctx: DistributedContext, path: str | os.Pa
 
 # ------------------------------------------------------------------------------------------------- environments
 def _base_env(gym_id: str, gym_kwargs: Mapping, max_episode_steps: int | None, device):
-    import gymnasium as gym
     from torchrl.envs import GymEnv
 
-    if gym_id.startswith("PointMaze"):
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
     kwargs = dict(gym_kwargs)
     if max_episode_steps:
         kwargs["max_episode_steps"] = int(max_episode_steps)
+    if gym_id.startswith("PointMaze"):
+        from torchrl_cplan.data.generation.maze import private_maze_files  # registers the PointMaze ids
+
+        with private_maze_files():
+            return GymEnv(gym_id, device=device, **kwargs)
     return GymEnv(gym_id, device=device, **kwargs)
 
 

@@ -23,9 +23,9 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from tqdm.auto import tqdm
 
 from torchrl_cplan.data.generation._minari import AtomicDatasetWriter
-from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.data.generation.policies import BehaviorPolicy, load_behavior_policy
 from torchrl_cplan.data.scores import REFERENCE_SCORES, normalized_score
+from torchrl_cplan.progress import progress_bar
 
 __all__ = [
     "GENERATOR_VERSION",

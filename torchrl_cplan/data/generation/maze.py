@@ -18,7 +18,10 @@ of the goal. References: the mean return of uniform random actions and of the no
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import tempfile
 from collections import deque
 
 import gymnasium as gym
@@ -28,15 +31,33 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from tqdm.auto import tqdm
 
 from torchrl_cplan.data.generation._minari import AtomicDatasetWriter
-from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.data.generation.locomotion import DISCLAIMER, GENERATOR_VERSION
+from torchrl_cplan.progress import progress_bar
 
-__all__ = ["MAZE_ENVS", "WaypointController", "evaluate_maze_policy", "generate_maze", "make_maze_env"]
+__all__ = ["MAZE_ENVS", "WaypointController", "evaluate_maze_policy", "generate_maze", "make_maze_env",
+           "private_maze_files"]
 
 gym.register_envs(gymnasium_robotics)
 
 MAZE_ENVS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
 _GOAL_RADIUS = 0.45
+
+
+@contextlib.contextmanager
+def private_maze_files():
+    """Build PointMaze environments inside this context to leave no file behind.
+
+    Gymnasium-Robotics' ``Maze.make_maze`` writes each maze's MuJoCo XML into the parent of a
+    ``TemporaryDirectory`` (the system temp folder) and never deletes it. Inside this context that parent is a
+    private folder, removed on exit; MuJoCo has read the XML by the time ``gym.make`` returns.
+    """
+    private, previous = tempfile.mkdtemp(prefix="torchrl_cplan-maze-"), tempfile.tempdir
+    tempfile.tempdir = private
+    try:
+        yield
+    finally:
+        tempfile.tempdir = previous
+        shutil.rmtree(private, ignore_errors=True)
 
 
 def make_maze_env(maze: str, stream: bool = False, max_episode_steps: int | None = None) -> gym.Env:
@@ -55,7 +76,8 @@ def make_maze_env(maze: str, stream: bool = False, max_episode_steps: int | None
         kwargs["max_episode_steps"] = max_episode_steps
     elif stream:
         kwargs["max_episode_steps"] = 2**62
-    return gym.make(MAZE_ENVS[maze], **kwargs)
+    with private_maze_files():
+        return gym.make(MAZE_ENVS[maze], **kwargs)
 
 
 class WaypointController:
