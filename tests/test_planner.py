@@ -322,6 +322,35 @@ class TestTrajectoryPlanner:
         assert TrajectoryPlanner.from_checkpoint(save_checkpoint(tmp_path / "c.pt", common), "cp").denoiser \
             .guidance_range is None
 
+    @pytest.mark.parametrize("method, options", [("cp", {}), ("dd", {"S_churn": 40.0})])
+    def test_deterministic_exploration_type(self, method, options):
+        """DETERMINISTIC: a zero latent, no injected noise: equal inputs give equal actions, whatever the seed."""
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        history = TensorDict({"observation_history": torch.randn(3, (C + 1) * OBS)}, [3])
+        planner = make_planner(method, num_steps=2, seed=0, return_plan=True, **options)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            first = planner(history.clone())
+            planner.set_seed(123)
+            second = planner(history.clone())
+        torch.testing.assert_close(second["action"], first["action"], rtol=0, atol=0)
+        torch.testing.assert_close(second["plan"], first["plan"], rtol=0, atol=0)
+        sampled = [planner(history.clone())["action"] for _ in range(2)]  # default (random) mode: samples
+        assert not torch.equal(sampled[0], sampled[1]) and not torch.equal(sampled[0], first["action"])
+        if method == "cp":  # the chain by hand: f(0 at T), then f(x0 + sqrt(t^2 - eps^2) * 0 at t) = f(x0 at t)
+            times = planner.sampler.times
+            f = planner.denoiser
+            known = planner.normalizer.normalize(history["observation_history"].reshape(3, C + 1, OBS))
+
+            def inpaint(x):
+                return torch.cat([known, x[:, C + 1:]], dim=1)
+
+            kw = {"return_to_go": torch.ones(3, 1), "guidance_scale": torch.ones(3)}
+            with torch.no_grad():
+                x = f(inpaint(torch.zeros(3, C + H, OBS)), torch.full((3,), times[0]), **kw)
+                x = inpaint(f(inpaint(x), torch.full((3,), times[1]), **kw))
+            torch.testing.assert_close(planner.normalizer.normalize(first["plan"]), x[:, C:], rtol=1e-5, atol=1e-5)
+
     def test_unbatched_and_device_argument(self):
         planner = make_planner("dd", num_steps=2, device="cpu", return_plan=True)
         td = planner(TensorDict({"observation_history": torch.randn((C + 1) * OBS)}, []))

@@ -27,6 +27,7 @@ from typing import Any, Callable, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -61,7 +62,10 @@ class TrajectoryPlanner(TensorDictModuleBase):
         return_plan: also write the plan.
         guidance_check: what a guidance scale outside the student's distilled range (``denoiser.guidance_range``,
             e.g. ``(0, 1)``) does: ``"warn"`` (once), ``"raise"`` or ``"off"``. A NaN one always raises.
-        seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it).
+        seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
+            ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
+            from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
+            equal inputs give equal actions; the default (random) mode samples the plan.
         device: where the networks and the generator live.
 
     Examples:
@@ -384,12 +388,16 @@ class TrajectoryPlanner(TensorDictModuleBase):
 
         length = self.history_length + self.horizon
         generator = self._get_generator()
-        noise = torch.randn(batch, length, self.obs_dim, generator=generator, device=self.device)
+        # ExplorationType.DETERMINISTIC (TorchRL's DiffusionActor convention): a zero latent and no noise injected.
+        deterministic = interaction_type() == InteractionType.DETERMINISTIC
+        shape = (batch, length, self.obs_dim)
+        noise = (torch.zeros(shape, device=self.device) if deterministic
+                 else torch.randn(shape, generator=generator, device=self.device))
         denoiser = self._compiled if self._compiled is not None else self.denoiser
         with torch.no_grad():
             plan = self.sampler(
                 denoiser, noise, return_to_go=target_return[:, None], guidance_scale=guidance_scale,
-                inpaint=inpaint, generator=generator,
+                inpaint=inpaint, generator=generator, **({"deterministic": True} if deterministic else {}),
             )
             action = self._actions(known[:, -1], plan)
         if not bool(torch.isfinite(action).all()):

@@ -78,6 +78,13 @@ def _as_levels(sigmas: Sequence[float] | torch.Tensor, name: str) -> list[float]
     return levels
 
 
+def _noise_like(x: torch.Tensor, generator: torch.Generator | None, deterministic: bool) -> torch.Tensor:
+    """Standard normal noise of ``x``'s shape from ``generator``, or zeros when ``deterministic``."""
+    if deterministic:
+        return torch.zeros_like(x)
+    return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+
+
 def heun_sampler(
     denoiser: Callable,
     x: torch.Tensor,
@@ -87,6 +94,7 @@ def heun_sampler(
     guidance_scale: float | torch.Tensor | None = None,
     inpaint: Inpaint | None = None,
     generator: torch.Generator | None = None,
+    deterministic: bool = False,
     S_churn: float = 0.0,
     S_min: float = 0.0,
     S_max: float = float("inf"),
@@ -106,6 +114,7 @@ def heun_sampler(
         guidance_scale: the CFG scale w (float or ``[*B]``), see :func:`guided_denoise`.
         inpaint: ``x -> x`` writing the known states, applied before every call and after the last step.
         generator: source of the churn noise.
+        deterministic: churn adds zero noise (TorchRL's ``DETERMINISTIC`` interaction type).
 
     Returns:
         The sample ``x_0: [*B, L, D]``.
@@ -130,8 +139,7 @@ def heun_sampler(
         gamma = min(S_churn / num_steps, math.sqrt(2) - 1) if S_min <= t_cur <= S_max else 0.0
         t_hat = t_cur * (1 + gamma)
         if gamma > 0:
-            noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-            x = x + math.sqrt(t_hat**2 - t_cur**2) * S_noise * noise
+            x = x + math.sqrt(t_hat**2 - t_cur**2) * S_noise * _noise_like(x, generator, deterministic)
         # Euler step (line 7-8), then the 2nd-order correction unless the next level is 0 (lines 9-11).
         x, d = derivative(x, t_hat)
         x_next = x + (t_next - t_hat) * d
@@ -151,6 +159,7 @@ def consistency_sampler(
     guidance_scale: float | torch.Tensor | None = None,
     inpaint: Inpaint | None = None,
     generator: torch.Generator | None = None,
+    deterministic: bool = False,
     sigma_min: float | None = None,
 ) -> torch.Tensor:
     """Multistep consistency sampling (the paper's Algorithm 2, lines 5 to 10; Song et al. 2023, Algorithm 1).
@@ -167,6 +176,7 @@ def consistency_sampler(
         guidance_scale: w, a float or ``[*B]``.
         inpaint: ``x -> x`` writing the known states before every network call and after the last step.
         generator: source of the re-noising ``z``.
+        deterministic: ``z = 0`` (TorchRL's ``DETERMINISTIC`` interaction type).
         sigma_min: eps; defaults to ``model.sigma_min``.
 
     Returns:
@@ -183,8 +193,7 @@ def consistency_sampler(
         kwargs["guidance_scale"] = guidance_scale
     x = model(inpaint(x), _full_sigma(levels[0], x), **kwargs)
     for t in levels[1:]:
-        z = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-        x = x + math.sqrt(t**2 - eps**2) * z
+        x = x + math.sqrt(t**2 - eps**2) * _noise_like(x, generator, deterministic)
         x = model(inpaint(x), _full_sigma(t, x), **kwargs)
     return inpaint(x)
 
