@@ -3,6 +3,7 @@
 Trained on the same data (the normalised states of the same transition buffer) for the same number of gradient steps
 as the planners' teacher; evaluated as a TorchRL policy that normalises its observation itself.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -29,15 +30,24 @@ def make_bc_policy(
     normalizer: nn.Module, obs_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)
 ) -> tuple[TensorDictSequential, TensorDictModule]:
     """Returns ``(policy, actor)``: the policy reads raw ``observation``; the actor reads normalised states."""
-    mlp = nn.Sequential(MLP(in_features=obs_dim, out_features=action_dim, num_cells=list(hidden),
-                            activation_class=nn.ReLU), nn.Tanh())
+    mlp = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=action_dim, num_cells=list(hidden), activation_class=nn.ReLU), nn.Tanh()
+    )
     actor = TensorDictModule(mlp, in_keys=["observation_normalized"], out_keys=["action"])
     normalize = TensorDictModule(_Normalize(normalizer), in_keys=["observation"], out_keys=["observation_normalized"])
     return TensorDictSequential(normalize, actor), actor
 
 
-def train_bc(transitions, normalizer, obs_dim: int, action_dim: int, steps: int, lr: float = 3e-4,
-             device: str = "cpu", progress: bool = True) -> TensorDictSequential:
+def train_bc(
+    transitions,
+    normalizer,
+    obs_dim: int,
+    action_dim: int,
+    steps: int,
+    lr: float = 3e-4,
+    device: str = "cpu",
+    progress: bool = True,
+) -> TensorDictSequential:
     """``steps`` Adam steps of MSE behaviour cloning on ``transitions`` (a buffer of normalised ``observation``)."""
     policy, actor = make_bc_policy(normalizer, obs_dim, action_dim)
     policy = policy.to(device)

@@ -12,6 +12,7 @@ from different noises (two independent plans for the same history).
     python benchmarks/consistency_check.py --teacher runs/.../teacher/step9000.pt \\
         --students runs/.../distill/step2000.pt runs/.../distill/step4000.pt
 """
+
 from __future__ import annotations
 
 import argparse
@@ -80,10 +81,11 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
-    import utils
     from torchrl_cplan.checkpoint import build_student, build_teacher, load_checkpoint, load_state
     from torchrl_cplan.data import Normalizer
     from torchrl_cplan.modules import ConsistencyPrecond, karras_sigmas
+
+    import utils
 
     ckpt = load_checkpoint(args.teacher, require=("model", "teacher", "normalizer", "dataset", "return_stats"))
     model = ckpt["model"]
@@ -94,9 +96,17 @@ def main(argv=None) -> dict:
     ds, stats = ckpt["dataset"], ckpt["return_stats"]
     data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
     generator = torch.Generator().manual_seed(args.seed)
-    windows = utils.make_window_buffer(data, history_length=model["history_length"], horizon=model["horizon"],
-                                       batch_size=args.batch, gamma=stats["gamma"], truncation=stats["truncation"],
-                                       normalizer=normalizer, generator=generator, device="cpu")
+    windows = utils.make_window_buffer(
+        data,
+        history_length=model["history_length"],
+        horizon=model["horizon"],
+        batch_size=args.batch,
+        gamma=stats["gamma"],
+        truncation=stats["truncation"],
+        normalizer=normalizer,
+        generator=generator,
+        device="cpu",
+    )
     C = model["history_length"]
     known = windows.sample()["observation"][:, : C + 1]
     batch, length, dim = known.shape[0], C + model["horizon"], known.shape[-1]
@@ -105,8 +115,9 @@ def main(argv=None) -> dict:
     sigmas = karras_sigmas(args.num_scales, teacher.sigma_min, teacher.sigma_max).float().flip(0)
     noise = torch.randn(batch, length, dim, generator=generator)
     trajectory = teacher_trajectory(teacher, known, sigmas, noise, return_to_go, w)
-    other = teacher_trajectory(teacher, known, sigmas, torch.randn(batch, length, dim, generator=generator),
-                               return_to_go, w)[-1]
+    other = teacher_trajectory(
+        teacher, known, sigmas, torch.randn(batch, length, dim, generator=generator), return_to_go, w
+    )[-1]
     # the plan, and the row the inverse dynamics reads: a_C = h(s_C, s_{C+1})
     rows = {"plan": slice(C + 1, length), "next_state": slice(C + 1, C + 2)}
     independent = row_mse(other, trajectory[-1], rows)
@@ -122,17 +133,27 @@ def main(argv=None) -> dict:
         students[name] = student.eval()
     errors = {name: consistency_errors(s, trajectory, sigmas, return_to_go, w, rows) for name, s in students.items()}
     curves = {name: e["plan"] for name, e in errors.items()}
-    result = header("cpu", seeds=[args.seed], teacher=str(args.teacher), students=list(args.students),
-                    settings={k: getattr(args, k) for k in ("num_scales", "guidance_scale", "target_return", "batch")},
-                    times=sigmas.tolist(), independent_plans_mse=independent["plan"], consistency_mse=curves,
-                    independent_plans_next_state_mse=independent["next_state"],
-                    next_state_consistency_mse={name: e["next_state"] for name, e in errors.items()})
+    result = header(
+        "cpu",
+        seeds=[args.seed],
+        teacher=str(args.teacher),
+        students=list(args.students),
+        settings={k: getattr(args, k) for k in ("num_scales", "guidance_scale", "target_return", "batch")},
+        times=sigmas.tolist(),
+        independent_plans_mse=independent["plan"],
+        consistency_mse=curves,
+        independent_plans_next_state_mse=independent["next_state"],
+        next_state_consistency_mse={name: e["next_state"] for name, e in errors.items()},
+    )
     out = Path(args.out)
     write_json(out, result)
     plot(result, out.with_suffix(".png"))
     for name, errors in curves.items():
-        print(f"{name:50s} t=T: {errors[0]:.4f}  t~1: {errors[min(range(len(sigmas)), key=lambda k: abs(sigmas[k] - 1))]:.4f}"
-              f"  (independent plans: {independent['plan']:.4f})")
+        print(
+            f"{name:50s} t=T: {errors[0]:.4f}  "
+            f"t~1: {errors[min(range(len(sigmas)), key=lambda k: abs(sigmas[k] - 1))]:.4f}"
+            f"  (independent plans: {independent['plan']:.4f})"
+        )
     return result
 
 

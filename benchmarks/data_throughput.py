@@ -6,6 +6,7 @@ Two synthetic 1M-step datasets (obs dim 11, action dim 3): 1,000 episodes of 1,0
 50,000 episodes of 20 steps (many short episodes, the worst case for the converter). Windows: batch 512, H = 32,
 C = 8 (issue 4's target: 20k windows/s or more).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,13 +58,28 @@ def main(argv=None):
                 for _ in range(args.batches):
                     buffer.sample()
                 rates[label] = args.batches * 512 / (time.perf_counter() - t0)
-            results.append({"dataset": name, "steps": int(sum(lengths)), "episodes": len(lengths),
-                            "convert_s": convert_s, "open_from_cache_s": open_s, **rates})
+            results.append(
+                {
+                    "dataset": name,
+                    "steps": int(sum(lengths)),
+                    "episodes": len(lengths),
+                    "convert_s": convert_s,
+                    "open_from_cache_s": open_s,
+                    **rates,
+                }
+            )
             print(results[-1])
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    out = write_json(args.out, header("cpu", seeds=[args.seed], settings={
-        "batch_size": 512, "horizon": 32, "history_length": 8, "obs_dim": 11, "threads": args.threads}, entries=results))
+    out = write_json(
+        args.out,
+        header(
+            "cpu",
+            seeds=[args.seed],
+            settings={"batch_size": 512, "horizon": 32, "history_length": 8, "obs_dim": 11, "threads": args.threads},
+            entries=results,
+        ),
+    )
     print(f"wrote {out}")
 
 

@@ -10,6 +10,7 @@ warm-up. Network weights are random: latency does not depend on them.
 Writes ``benchmarks/results/latency.json`` (and a plot beside it). An entry whose single call would exceed
 ``--budget-s`` is not run; it is listed under ``skipped`` with its reason (never estimated).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,12 +23,12 @@ import torch
 from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import header, write_json  # noqa: E402
-
 from torchrl_cplan import TrajectoryPlanner  # noqa: E402
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_student, build_teacher, model_config  # noqa: E402
 from torchrl_cplan.data import Normalizer  # noqa: E402
 from torchrl_cplan.progress import progress_bar  # noqa: E402
+
+from _common import header, write_json  # noqa: E402
 
 NETWORKS = {"paper": dict(dim=128, dim_mults=(1, 4, 8)), "cpu": dict(dim=32, dim_mults=(1, 2, 4))}
 OBS_DIM, ACTION_DIM, HORIZON, HISTORY = 11, 3, 32, 8
@@ -85,51 +86,108 @@ def main(argv=None):
             c_noise = torch.zeros(batch, device=device)
             R, w = torch.ones(batch, 1, device=device), torch.ones(batch, device=device)
             with torch.no_grad():
-                fwd = timed(lambda: student.model(x, c_noise, return_to_go=R, guidance_scale=w), device,
-                            args.min_calls, args.min_seconds, args.max_calls, warmup=3)
-                fwd_cfg = timed(lambda: teacher.model(torch.cat([x, x]), torch.cat([c_noise, c_noise]),
-                                                      return_to_go=torch.cat([R, R])), device,
-                                args.min_calls, args.min_seconds, args.max_calls, warmup=3)
-            td = TensorDict({"observation_history": torch.randn(batch, (HISTORY + 1) * OBS_DIM, device=device),
-                             "step_count": torch.full((batch, 1), 50, device=device)}, [batch])
+                fwd = timed(
+                    lambda: student.model(x, c_noise, return_to_go=R, guidance_scale=w),
+                    device,
+                    args.min_calls,
+                    args.min_seconds,
+                    args.max_calls,
+                    warmup=3,
+                )
+                fwd_cfg = timed(
+                    lambda: teacher.model(
+                        torch.cat([x, x]), torch.cat([c_noise, c_noise]), return_to_go=torch.cat([R, R])
+                    ),
+                    device,
+                    args.min_calls,
+                    args.min_seconds,
+                    args.max_calls,
+                    warmup=3,
+                )
+            td = TensorDict(
+                {
+                    "observation_history": torch.randn(batch, (HISTORY + 1) * OBS_DIM, device=device),
+                    "step_count": torch.full((batch, 1), 50, device=device),
+                },
+                [batch],
+            )
             runs = [("dd", n) for n in args.dd_steps] + [("cp", n) for n in args.cp_steps]
             for planner_name, steps in progress_bar(runs, desc=f"{net_name} network, batch {batch}"):
                 if planner_name == "dd":
-                    planner = TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=steps,
-                                                                  horizon=HORIZON, history_length=HISTORY, seed=0)
+                    planner = TrajectoryPlanner.decision_diffuser(
+                        teacher, h, normalizer, num_steps=steps, horizon=HORIZON, history_length=HISTORY, seed=0
+                    )
                     predicted_s = planner.network_calls * fwd_cfg["ms"] / 1e3
                 else:
-                    planner = TrajectoryPlanner.consistency(student, h, normalizer, num_steps=steps,
-                                                            horizon=HORIZON, history_length=HISTORY, seed=0)
+                    planner = TrajectoryPlanner.consistency(
+                        student, h, normalizer, num_steps=steps, horizon=HORIZON, history_length=HISTORY, seed=0
+                    )
                     predicted_s = planner.network_calls * fwd["ms"] / 1e3
                 if predicted_s > args.budget_s:
-                    skipped.append({"planner": planner_name, "steps": steps, "batch": batch, "network": net_name,
-                                    "reason": f"{planner.network_calls} network calls of {fwd_cfg['ms'] if planner_name == 'dd' else fwd['ms']:.0f} ms "
-                                              f"exceed the {args.budget_s:.0f} s budget per call"})
+                    skipped.append(
+                        {
+                            "planner": planner_name,
+                            "steps": steps,
+                            "batch": batch,
+                            "network": net_name,
+                            "reason": f"{planner.network_calls} network calls of "
+                            f"{fwd_cfg['ms'] if planner_name == 'dd' else fwd['ms']:.0f} ms "
+                            f"exceed the {args.budget_s:.0f} s budget per call",
+                        }
+                    )
                     continue
                 if args.compile or args.cuda_graphs:
                     planner.compile_denoiser(mode="reduce-overhead" if args.cuda_graphs else None)
-                result = timed(lambda: planner(td), device, args.min_calls, args.min_seconds, args.max_calls,
-                               warmup=3 if predicted_s < 1 else 1)
-                entries.append({
-                    "planner": planner_name, "steps": steps, "batch": batch, "network": net_name,
-                    "network_parameters": params, "network_calls": planner.network_calls,
-                    "ms_per_action": result["ms"], "ms_q25": result["q25"], "ms_q75": result["q75"],
-                    "calls_timed": result["calls"], "forward_ms": fwd["ms"], "forward_cfg_ms": fwd_cfg["ms"],
-                })
+                result = timed(
+                    lambda: planner(td),
+                    device,
+                    args.min_calls,
+                    args.min_seconds,
+                    args.max_calls,
+                    warmup=3 if predicted_s < 1 else 1,
+                )
+                entries.append(
+                    {
+                        "planner": planner_name,
+                        "steps": steps,
+                        "batch": batch,
+                        "network": net_name,
+                        "network_parameters": params,
+                        "network_calls": planner.network_calls,
+                        "ms_per_action": result["ms"],
+                        "ms_q25": result["q25"],
+                        "ms_q75": result["q75"],
+                        "calls_timed": result["calls"],
+                        "forward_ms": fwd["ms"],
+                        "forward_cfg_ms": fwd_cfg["ms"],
+                    }
+                )
             by = {(e["planner"], e["steps"]): e for e in entries if e["network"] == net_name and e["batch"] == batch}
             key = f"{net_name}/batch{batch}"
             summary[key] = {"forward_ms": fwd["ms"]}
             if ("cp", 2) in by:
                 summary[key]["cp2_over_limit"] = by[("cp", 2)]["ms_per_action"] / (2 * fwd["ms"])
                 if ("dd", 20) in by:
-                    summary[key]["speedup_cp2_vs_dd20"] = by[("dd", 20)]["ms_per_action"] / by[("cp", 2)]["ms_per_action"]
+                    summary[key]["speedup_cp2_vs_dd20"] = (
+                        by[("dd", 20)]["ms_per_action"] / by[("cp", 2)]["ms_per_action"]
+                    )
 
-    payload = header(device, seeds=[args.seed], settings={
-        "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "horizon": HORIZON, "history_length": HISTORY,
-        "networks": {k: {"dim": v["dim"], "dim_mults": list(v["dim_mults"])} for k, v in NETWORKS.items()},
-        "compile": args.compile, "cuda_graphs": args.cuda_graphs,
-    }, entries=entries, skipped=skipped, summary=summary)
+    payload = header(
+        device,
+        seeds=[args.seed],
+        settings={
+            "obs_dim": OBS_DIM,
+            "action_dim": ACTION_DIM,
+            "horizon": HORIZON,
+            "history_length": HISTORY,
+            "networks": {k: {"dim": v["dim"], "dim_mults": list(v["dim_mults"])} for k, v in NETWORKS.items()},
+            "compile": args.compile,
+            "cuda_graphs": args.cuda_graphs,
+        },
+        entries=entries,
+        skipped=skipped,
+        summary=summary,
+    )
     # the per-network headline figures the README quotes
     for key, value in summary.items():
         payload.setdefault("speedup_cp2_vs_dd20", {})[key] = value.get("speedup_cp2_vs_dd20")
@@ -160,7 +218,13 @@ def plot(payload, path):
         fwd = rows[0]["forward_ms"]
         ns = sorted({e["steps"] for e in rows})
         ax.plot(ns, [n * fwd for n in ns], "k--", lw=1, label="N plain forwards (limit)")
-        ax.set(xscale="log", yscale="log", xlabel="N (steps)", ylabel="ms per action", title=f"{net} network, batch {batch}")
+        ax.set(
+            xscale="log",
+            yscale="log",
+            xlabel="N (steps)",
+            ylabel="ms per action",
+            title=f"{net} network, batch {batch}",
+        )
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"latency on {payload['machine']['device']} ({payload['machine']['processor']})", fontsize=8)

@@ -23,6 +23,7 @@ asks for beside the dataset's. Planners are given as ``dd:N:PATH`` (a teacher ch
     python benchmarks/plan_feasibility.py --planners dd:20:runs/.../teacher/step9000.pt \\
         cp:2:runs/.../distill/step2000.pt --out benchmarks/results/plan_feasibility_halfcheetah.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,12 +69,14 @@ class Simulator:
         model = self.env.unwrapped.model
         self.nq, self.nv = model.nq, model.nv
         if obs_dim != self.nq - 1 + self.nv:
-            raise ValueError(f"{gym_id}: a {obs_dim}-d observation is not (qpos[1:], qvel) of nq={self.nq}, "
-                             f"nv={self.nv}; this check handles Gymnasium v5's default MuJoCo observations only.")
+            raise ValueError(
+                f"{gym_id}: a {obs_dim}-d observation is not (qpos[1:], qvel) of nq={self.nq}, "
+                f"nv={self.nv}; this check handles Gymnasium v5's default MuJoCo observations only."
+            )
 
     def step_from(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         qpos = np.concatenate([[0.0], obs[: self.nq - 1]])
-        self.env.unwrapped.set_state(qpos, obs[self.nq - 1:])
+        self.env.unwrapped.set_state(qpos, obs[self.nq - 1 :])
         return self.env.step(action)[0]
 
     def step_batch(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -95,21 +98,27 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     specs = [parse_planner(s) for s in args.planners]
 
-    import utils
     from tensordict import TensorDict
+
     from torchrl_cplan.checkpoint import load_checkpoint
     from torchrl_cplan.modules import TrajectoryPlanner
 
+    import utils
+
     ds = load_checkpoint(specs[0][2], require=("dataset",))["dataset"]
     if ds.get("goal_key"):
-        raise ValueError(f"{specs[0][2]}: its states are goal-augmented ({ds['id']}, goal_key={ds['goal_key']!r}); "
-                         "this check handles Gymnasium v5's MuJoCo locomotion observations only.")
+        raise ValueError(
+            f"{specs[0][2]}: its states are goal-augmented ({ds['id']}, goal_key={ds['goal_key']!r}); "
+            "this check handles Gymnasium v5's MuJoCo locomotion observations only."
+        )
     for _, _, path in specs[1:]:
         other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
-    planners = [TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
-                for method, steps, path in specs]
+    planners = [
+        TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
+        for method, steps, path in specs
+    ]
     # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)
     idm, normalizer, C = planners[0].inverse_dynamics, planners[0].normalizer, planners[0].history_length
     data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
@@ -132,34 +141,55 @@ def main(argv=None) -> dict:
     reached_data = sim.step_batch(current, action)
     reached_idm = sim.step_batch(current, idm_action)
     vel = sim.nq - 1  # qvel[0], the forward velocity
-    result = header("cpu", seeds=[args.seed], task=ds["task"], dataset=ds["id"], gym_id=gym_id, batch=args.batch,
-                    history_length=C, one_step_change_nmse=nmse(true_next, current),
-                    data_action_nmse=nmse(reached_data, true_next),
-                    inverse_dynamics_nmse=nmse(reached_idm, true_next),
-                    inverse_dynamics_action_mse=float(((idm_action - action) ** 2).mean()),
-                    data_forward_velocity=float(true_next[:, vel].mean()), planners=[])
-    print(f"{ds['task']}: one-step change {result['one_step_change_nmse']:.4f}, dataset action "
-          f"{result['data_action_nmse']:.5f}, inverse dynamics on the true next state "
-          f"{result['inverse_dynamics_nmse']:.4f}; dataset forward velocity {result['data_forward_velocity']:.2f}")
+    result = header(
+        "cpu",
+        seeds=[args.seed],
+        task=ds["task"],
+        dataset=ds["id"],
+        gym_id=gym_id,
+        batch=args.batch,
+        history_length=C,
+        one_step_change_nmse=nmse(true_next, current),
+        data_action_nmse=nmse(reached_data, true_next),
+        inverse_dynamics_nmse=nmse(reached_idm, true_next),
+        inverse_dynamics_action_mse=float(((idm_action - action) ** 2).mean()),
+        data_forward_velocity=float(true_next[:, vel].mean()),
+        planners=[],
+    )
+    print(
+        f"{ds['task']}: one-step change {result['one_step_change_nmse']:.4f}, dataset action "
+        f"{result['data_action_nmse']:.5f}, inverse dynamics on the true next state "
+        f"{result['inverse_dynamics_nmse']:.4f}; dataset forward velocity {result['data_forward_velocity']:.2f}"
+    )
     for (method, steps, path), planner in zip(specs, planners):
-        td = TensorDict({"observation_history": history, "step_count": torch.full((args.batch, 1), C)},
-                        [args.batch])
+        td = TensorDict({"observation_history": history, "step_count": torch.full((args.batch, 1), C)}, [args.batch])
         with torch.no_grad():
             td = planner(td)
         planned_next = td["plan"][:, 1]
         reached = sim.step_batch(current, td["action"].clamp(low, high))
-        entry = {"planner": method, "steps": steps, "checkpoint": path,
-                 "plan_nmse": nmse(reached, planned_next), "plan_vs_data_nmse": nmse(planned_next, true_next),
-                 "planned_forward_velocity": float(planned_next[:, vel].mean()),
-                 "reached_forward_velocity": float(reached[:, vel].mean())}
+        entry = {
+            "planner": method,
+            "steps": steps,
+            "checkpoint": path,
+            "plan_nmse": nmse(reached, planned_next),
+            "plan_vs_data_nmse": nmse(planned_next, true_next),
+            "planned_forward_velocity": float(planned_next[:, vel].mean()),
+            "reached_forward_velocity": float(reached[:, vel].mean()),
+        }
         if args.rollout_steps:
             entry.update(closed_loop(planner, ds, args, normalizer, vel))
         result["planners"].append(entry)
-        print(f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
-              f"{entry['plan_vs_data_nmse']:.4f}, forward velocity planned {entry['planned_forward_velocity']:.2f} "
-              f"reached {entry['reached_forward_velocity']:.2f}"
-              + (f"; closed loop: reached vs planned {entry['rollout_plan_nmse']:.4f}, forward velocity reached "
-                 f"{np.mean(entry['rollout_reached_forward_velocity']):.2f}" if args.rollout_steps else ""))
+        print(
+            f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
+            f"{entry['plan_vs_data_nmse']:.4f}, forward velocity planned {entry['planned_forward_velocity']:.2f} "
+            f"reached {entry['reached_forward_velocity']:.2f}"
+            + (
+                f"; closed loop: reached vs planned {entry['rollout_plan_nmse']:.4f}, forward velocity reached "
+                f"{np.mean(entry['rollout_reached_forward_velocity']):.2f}"
+                if args.rollout_steps
+                else ""
+            )
+        )
     out = Path(args.out)
     write_json(out, result)
     if args.rollout_steps:
@@ -181,16 +211,20 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
     planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]
     error = squared_error(normalizer, planned, reached)  # [E, T]
     count = alive.sum(0).clamp_min(1)
-    return {"rollout_envs": args.rollout_envs, "rollout_seed": args.rollout_seed,
-            "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
-            "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
-            "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
-            "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
-            "rollout_alive": alive.sum(0).tolist()}
+    return {
+        "rollout_envs": args.rollout_envs,
+        "rollout_seed": args.rollout_seed,
+        "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
+        "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
+        "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
+        "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
+        "rollout_alive": alive.sum(0).tolist(),
+    }
 
 
 def plot(result: dict, path: Path) -> None:
-    """Closed loop, per step: forward velocity planned (dashed) and reached (solid), and the reached-vs-planned error."""
+    """Closed loop, per step: forward velocity planned (dashed) and reached (solid), and the reached-vs-planned
+    error."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -8,6 +8,7 @@ episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=
 paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference only: ours are measured on
 D4RL-style data generated here on Gymnasium v5 and PointMaze.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,18 +31,23 @@ PAPER = {
     "halfcheetah-medium-expert": {"dd": 90.6, "cp": 94.0, "bc": 55.2},
     "pointmaze-umaze": {"dd": 113.9, "cp": 122.7, "bc": None},
 }
-COLUMNS = (("decision_diffuser", 20, "DD N=20"), ("consistency", 1, "CP N=1"), ("consistency", 2, "CP N=2"),
-           ("behaviour_cloning", None, "BC"))
+COLUMNS = (
+    ("decision_diffuser", 20, "DD N=20"),
+    ("consistency", 1, "CP N=1"),
+    ("consistency", 2, "CP N=2"),
+    ("behaviour_cloning", None, "BC"),
+)
 
 
 def pooled(entries: list[dict]) -> tuple[float, float, int]:
     """(mean of the seed means, std over all episodes pooled, total episodes) of one cell's entries."""
     n = sum(e["episodes"] for e in entries)
     mean = sum(e["normalized_score_mean"] for e in entries) / len(entries)
-    second = sum(e["episodes"] * (e["normalized_score_std"] ** 2 + e["normalized_score_mean"] ** 2)
-                 for e in entries) / n
+    second = (
+        sum(e["episodes"] * (e["normalized_score_std"] ** 2 + e["normalized_score_mean"] ** 2) for e in entries) / n
+    )
     episode_mean = sum(e["episodes"] * e["normalized_score_mean"] for e in entries) / n
-    return mean, math.sqrt(max(second - episode_mean ** 2, 0.0)), n
+    return mean, math.sqrt(max(second - episode_mean**2, 0.0)), n
 
 
 def cell(entries: list[dict], planner: str, steps) -> list[dict]:
@@ -55,8 +61,10 @@ def per_seed_gaps(rows: list[dict]) -> dict[int, float]:
     """CP N=2 minus DD N=20 for every training seed that has both cells."""
     gaps = {}
     for seed in sorted({s for e in rows for s in e["seeds"]}):
-        cp, dd = (cell([e for e in rows if e["seeds"] == [seed]], *key)
-                  for key in (("consistency", 2), ("decision_diffuser", 20)))
+        cp, dd = (
+            cell([e for e in rows if e["seeds"] == [seed]], *key)
+            for key in (("consistency", 2), ("decision_diffuser", 20))
+        )
         if cp and dd:
             gaps[seed] = pooled(cp)[0] - pooled(dd)[0]
     return gaps
@@ -68,16 +76,22 @@ def gap_standard_error(rows: list[dict]) -> float:
     gaps = list(per_seed_gaps(rows).values())
     if len(gaps) >= 2:
         return statistics.stdev(gaps) / math.sqrt(len(gaps))
-    (_, s_cp, n_cp), (_, s_dd, n_dd) = (pooled(cell(rows, *key))
-                                        for key in (("consistency", 2), ("decision_diffuser", 20)))
+    (_, s_cp, n_cp), (_, s_dd, n_dd) = (
+        pooled(cell(rows, *key)) for key in (("consistency", 2), ("decision_diffuser", 20))
+    )
     return math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
 
 
 def samples_share(rows: list[dict]) -> str:
     """The teacher's training samples (steps x batch) as a share of the paper's, per distinct teacher."""
     # Entries written before teacher_batch_size was recorded all ran the cpu preset (batch 256).
-    shares = sorted({e["teacher_steps"] * e.get("teacher_batch_size", 256) / PAPER_SAMPLES
-                     for e in rows if e.get("teacher_steps") is not None})
+    shares = sorted(
+        {
+            e["teacher_steps"] * e.get("teacher_batch_size", 256) / PAPER_SAMPLES
+            for e in rows
+            if e.get("teacher_steps") is not None
+        }
+    )
     return ",".join(f"{100 * x:.1f}%" for x in shares) or "–"
 
 
@@ -90,8 +104,10 @@ def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
             continue
         values = list(gaps.values())
         per_seed = ", ".join(f"seed {s} {g:+.1f}" for s, g in gaps.items())
-        lines.append(f"\n{task}, CP2 − DD20 per training seed: {per_seed}; over the {len(values)} seeds "
-                     f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)")
+        lines.append(
+            f"\n{task}, CP2 − DD20 per training seed: {per_seed}; over the {len(values)} seeds "
+            f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)"
+        )
     return lines
 
 
@@ -100,15 +116,25 @@ def table(payload: dict) -> str:
     entries = payload["entries"]
     tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
     tasks += sorted({e["task"] for e in entries} - set(tasks))
-    head = ["task", "seeds", "teacher / student steps", "teacher samples / paper's", *(c[2] for c in COLUMNS),
-            "CP2 − DD20 ± s.e.", "CP2 − BC", "ms/action DD20 / CP2", "paper DD / CP / BC"]
+    head = [
+        "task",
+        "seeds",
+        "teacher / student steps",
+        "teacher samples / paper's",
+        *(c[2] for c in COLUMNS),
+        "CP2 − DD20 ± s.e.",
+        "CP2 − BC",
+        "ms/action DD20 / CP2",
+        "paper DD / CP / BC",
+    ]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for task in tasks:
         rows = [e for e in entries if e["task"] == task]
         seeds = sorted({s for e in rows for s in e["seeds"]})
         teacher = sorted({e["teacher_steps"] for e in rows if e.get("teacher_steps") is not None})
-        student = sorted({e["distill_steps"] for e in rows
-                          if e["planner"] == "consistency" and e.get("distill_steps") is not None})
+        student = sorted(
+            {e["distill_steps"] for e in rows if e["planner"] == "consistency" and e.get("distill_steps") is not None}
+        )
         values, means = [], {}
         for planner, steps, _ in COLUMNS:
             found = cell(rows, planner, steps)
@@ -118,9 +144,10 @@ def table(payload: dict) -> str:
             mean, std, n = pooled(found)
             means[(planner, steps)] = mean
             values.append(f"{mean:.1f} ± {std:.1f}")
-        gaps = ["–" if not {("consistency", 2), other} <= set(means)
-                else f"{means[('consistency', 2)] - means[other]:+.1f}"
-                for other in (("decision_diffuser", 20), ("behaviour_cloning", None))]
+        gaps = [
+            "–" if not {("consistency", 2), other} <= set(means) else f"{means[('consistency', 2)] - means[other]:+.1f}"
+            for other in (("decision_diffuser", 20), ("behaviour_cloning", None))
+        ]
         if gaps[0] != "–":
             gaps[0] += f" ± {gap_standard_error(rows):.1f}"
         ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
@@ -128,18 +155,30 @@ def table(payload: dict) -> str:
         paper = PAPER.get(task, {})
         ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))
         steps = f"{','.join(map(str, teacher)) or '–'} / {','.join(map(str, student)) or '–'}"
-        lines.append("| " + " | ".join([task, ",".join(map(str, seeds)), steps, samples_share(rows),
-                                        *values, *gaps, ms, ref]) + " |")
+        lines.append(
+            "| "
+            + " | ".join([task, ",".join(map(str, seeds)), steps, samples_share(rows), *values, *gaps, ms, ref])
+            + " |"
+        )
     episodes = sorted({e["episodes"] for e in entries})
-    presets = sorted({next((a.split("=", 1)[1] for a in e.get("settings", {}).get("teacher_args", [])
-                            if a.startswith("preset=")), "cpu") for e in entries})
+    presets = sorted(
+        {
+            next(
+                (a.split("=", 1)[1] for a in e.get("settings", {}).get("teacher_args", []) if a.startswith("preset=")),
+                "cpu",
+            )
+            for e in entries
+        }
+    )
     lines.extend(seed_gaps(entries, tasks))
     lines.append("")
-    lines.append(f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), "
-                 f"{'/'.join(presets)} preset, "
-                 f"{'/'.join(map(str, episodes))} evaluation episodes per seed, date {payload.get('date', '?')}; "
-                 "the paper's columns are its Tables 1 and 2 (D4RL v2 files; for PointMaze U-Maze its Maze2D "
-                 "U-Maze row with Diffuser in the DD column) and are not the same measurement.")
+    lines.append(
+        f"Measured on D4RL-style data generated here (Gymnasium v5 MuJoCo, PointMaze), "
+        f"{'/'.join(presets)} preset, "
+        f"{'/'.join(map(str, episodes))} evaluation episodes per seed, date {payload.get('date', '?')}; "
+        "the paper's columns are its Tables 1 and 2 (D4RL v2 files; for PointMaze U-Maze its Maze2D "
+        "U-Maze row with Diffuser in the DD column) and are not the same measurement."
+    )
     return "\n".join(lines)
 
 
@@ -148,7 +187,7 @@ def rewrite_readme(readme: Path, text: str) -> None:
     body = readme.read_text()
     if START not in body or END not in body or body.index(START) > body.index(END):
         raise ValueError(f"{readme} has no {START} ... {END} block to rewrite")
-    new = body[: body.index(START) + len(START)] + "\n" + text + "\n" + body[body.index(END):]
+    new = body[: body.index(START) + len(START)] + "\n" + text + "\n" + body[body.index(END) :]
     atomic_write(readme, lambda f: f.write(new))
 
 

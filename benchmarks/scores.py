@@ -23,6 +23,7 @@ the D4RL files: the paper's numbers are for reference only.
     python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 \
         --distill-steps 500 --distill-eval-every 0                      # a short run, one student chunk
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,19 +68,35 @@ def step_of(checkpoint: Path) -> int:
     return int(load_checkpoint(checkpoint, require=("training",))["training"]["step"]) if checkpoint.is_file() else 0
 
 
-def evaluate(checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path,
-             seed: int = 0) -> list[dict]:
+def evaluate(
+    checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path, seed: int = 0
+) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached
     (a cached file with another episode count is evaluated again)."""
     out = out_dir / "results.json"
     cached = load_json(out, {}).get("results")
     if cached and all(r["episodes"] == episodes for r in cached):
         return cached
-    run([sys.executable, "examples/evaluate.py", f"checkpoint={checkpoint}", f"run_dir={out_dir}",
-         "eval.compare=true", f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
-         f"eval.dd_steps=[{','.join(map(str, dd_steps))}]", f"eval.episodes={episodes}", f"eval.seeds=[{seed}]",
-         f"eval.num_envs={min(episodes, args.eval_envs)}", f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
-         f"num_threads={args.threads}", "logger=csv", "logger.progress=false", "eval.draw_plans=false"], log)
+    run(
+        [
+            sys.executable,
+            "examples/evaluate.py",
+            f"checkpoint={checkpoint}",
+            f"run_dir={out_dir}",
+            "eval.compare=true",
+            f"eval.cp_steps=[{','.join(map(str, cp_steps))}]",
+            f"eval.dd_steps=[{','.join(map(str, dd_steps))}]",
+            f"eval.episodes={episodes}",
+            f"eval.seeds=[{seed}]",
+            f"eval.num_envs={min(episodes, args.eval_envs)}",
+            f"eval.max_episode_steps={args.max_episode_steps or 'null'}",
+            f"num_threads={args.threads}",
+            "logger=csv",
+            "logger.progress=false",
+            "eval.draw_plans=false",
+        ],
+        log,
+    )
     return json.loads(out.read_text())["results"]
 
 
@@ -94,8 +111,18 @@ def plateaued(curve: list[dict]) -> bool:
     return b["normalized_score_mean"] - a["normalized_score_mean"] <= se
 
 
-def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, total: int, curve_file: Path,
-                    score, episodes: int, log: Path, until_plateau: bool = False) -> list[dict]:
+def train_in_chunks(
+    name: str,
+    cmd: list[str],
+    checkpoint: Path,
+    every: int,
+    total: int,
+    curve_file: Path,
+    score,
+    episodes: int,
+    log: Path,
+    until_plateau: bool = False,
+) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
     ``episodes`` episodes (a point scored on another count is scored again). With ``until_plateau``, stop after
@@ -111,8 +138,10 @@ def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, tot
         if not kept.is_file():
             done = step_of(checkpoint)
             if done > target:
-                raise RuntimeError(f"{checkpoint} ({name}) is at step {done}, past the chunk boundary {target} with "
-                                   f"no {kept.name}: rerun with the chunk size that wrote it, or a new --work-dir")
+                raise RuntimeError(
+                    f"{checkpoint} ({name}) is at step {done}, past the chunk boundary {target} with "
+                    f"no {kept.name}: rerun with the chunk size that wrote it, or a new --work-dir"
+                )
             start = time.perf_counter()
             if done < target:
                 run([*cmd, f"train.steps={target}", f"checkpoint.resume={str(checkpoint.is_file()).lower()}"], log)
@@ -134,21 +163,34 @@ def train_in_chunks(name: str, cmd: list[str], checkpoint: Path, every: int, tot
 
 def _score(results: list[dict], seed: int) -> dict:
     r = results[0]
-    return {"normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
-            "episodes": r["episodes"], "eval_seed": seed}
+    return {
+        "normalized_score_mean": r["normalized_score_mean"],
+        "normalized_score_std": r["normalized_score_std"],
+        "episodes": r["episodes"],
+        "eval_seed": seed,
+    }
 
 
-def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episodes: int, out: Path,
-                      max_episode_steps: int | None = None, num_envs: int = 20) -> dict:
+def behaviour_cloning(
+    task: str,
+    seed: int,
+    steps: int,
+    checkpoint: Path,
+    episodes: int,
+    out: Path,
+    max_episode_steps: int | None = None,
+    num_envs: int = 20,
+) -> dict:
     import numpy as np
     import torch
     from torchrl.envs.transforms import Compose
 
+    from torchrl_cplan.checkpoint import load_checkpoint
+    from torchrl_cplan.data import Normalizer, normalized_score
+
     import evaluate as evaluate_example
     import utils
     from bc import train_bc
-    from torchrl_cplan.checkpoint import load_checkpoint
-    from torchrl_cplan.data import Normalizer, normalized_score
 
     if out.is_file():
         return json.loads(out.read_text())
@@ -158,9 +200,14 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
     data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
     normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
     obs_dim, action_dim = data.steps["observation"].shape[-1], data.steps["action"].shape[-1]
-    policy = train_bc(data.transitions(batch_size=256, normalizer=normalizer,
-                                       generator=torch.Generator().manual_seed(seed)),
-                      normalizer, obs_dim, action_dim, steps=steps, progress=sys.stderr.isatty())
+    policy = train_bc(
+        data.transitions(batch_size=256, normalizer=normalizer, generator=torch.Generator().manual_seed(seed)),
+        normalizer,
+        obs_dim,
+        action_dim,
+        steps=steps,
+        progress=sys.stderr.isatty(),
+    )
 
     class _Shim:  # what make_eval_env asks of a policy: the state size and the transforms it needs
         def __init__(self, dim):
@@ -180,9 +227,15 @@ def behaviour_cloning(task: str, seed: int, steps: int, checkpoint: Path, episod
             returns.extend(np.atleast_1d(evaluate_example.first_episode_returns(rollout)[0]).tolist())
     returns = np.asarray(returns[:episodes])
     scores = np.asarray(normalized_score(ds["task"], returns))
-    result = {"normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),
-              "return_mean": float(returns.mean()), "returns": returns.tolist(), "episodes": int(episodes),
-              "steps_trained": int(steps), "wall_s": time.perf_counter() - start}
+    result = {
+        "normalized_score_mean": float(scores.mean()),
+        "normalized_score_std": float(scores.std()),
+        "return_mean": float(returns.mean()),
+        "returns": returns.tolist(),
+        "episodes": int(episodes),
+        "steps_trained": int(steps),
+        "wall_s": time.perf_counter() - start,
+    }
     out.write_text(json.dumps(result))
     return result
 
@@ -204,47 +257,102 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     # 2. the teacher, chunk by chunk, each chunk scored with DD N = 20 (score against training time)
     teacher = work / "teacher" / "checkpoint.pt"
     curve = train_in_chunks(
-        "teacher", [sys.executable, "examples/train_teacher.py", *data, *common, f"run_dir={teacher.parent}",
-                    *args.teacher_args],
-        teacher, args.eval_every, args.teacher_steps, work / "curve.json",
-        lambda kept, k: _score(evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log,
-                                        args.curve_seed), args.curve_seed), args.curve_episodes, log,
-        args.until_plateau)
+        "teacher",
+        [sys.executable, "examples/train_teacher.py", *data, *common, f"run_dir={teacher.parent}", *args.teacher_args],
+        teacher,
+        args.eval_every,
+        args.teacher_steps,
+        work / "curve.json",
+        lambda kept, k: _score(
+            evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log, args.curve_seed),
+            args.curve_seed,
+        ),
+        args.curve_episodes,
+        log,
+        args.until_plateau,
+    )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
 
     # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
     student = work / "distill" / "checkpoint.pt"
     distill_curve = train_in_chunks(
-        "student", [sys.executable, "examples/distill.py", f"teacher_checkpoint={best_ckpt}", *common,
-                    f"run_dir={student.parent}", f"loss.distance={args.distill_distance}", *args.distill_args],
-        student, args.distill_eval_every or args.distill_steps, args.distill_steps, work / "distill_curve.json",
-        lambda kept, k: _score(evaluate(kept, work / f"distill_curve_step{k}", args, [2], [],
-                                        args.student_curve_episodes, log, args.curve_seed), args.curve_seed),
-        args.student_curve_episodes, log, args.until_plateau)
+        "student",
+        [
+            sys.executable,
+            "examples/distill.py",
+            f"teacher_checkpoint={best_ckpt}",
+            *common,
+            f"run_dir={student.parent}",
+            f"loss.distance={args.distill_distance}",
+            *args.distill_args,
+        ],
+        student,
+        args.distill_eval_every or args.distill_steps,
+        args.distill_steps,
+        work / "distill_curve.json",
+        lambda kept, k: _score(
+            evaluate(
+                kept, work / f"distill_curve_step{k}", args, [2], [], args.student_curve_episodes, log, args.curve_seed
+            ),
+            args.curve_seed,
+        ),
+        args.student_curve_episodes,
+        log,
+        args.until_plateau,
+    )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
 
     # 4. both planners on the evaluation seed (every N of Figure 2 on --figure-task), 5. behaviour cloning
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
     results = evaluate(best_ckpt, work / f"eval_dd_step{best['step']}", args, [], dd_steps, args.episodes, log)
-    results += evaluate(work / "distill" / f"step{best_student['step']}.pt",
-                        work / f"eval_cp_step{best_student['step']}", args, cp_steps, [], args.episodes, log)
-    bc = behaviour_cloning(task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json",
-                           args.max_episode_steps, args.eval_envs)
+    results += evaluate(
+        work / "distill" / f"step{best_student['step']}.pt",
+        work / f"eval_cp_step{best_student['step']}",
+        args,
+        cp_steps,
+        [],
+        args.episodes,
+        log,
+    )
+    bc = behaviour_cloning(
+        task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
+    )
     teacher_batch = load_checkpoint(best_ckpt, require=("config",))["config"]["replay_buffer"]["batch_size"]
-    stops = {stage: ("plateau" if args.until_plateau and plateaued(c) else "cap")
-             for stage, c in (("teacher", curve), ("student", distill_curve))}
-    entries = [{
-        "task": task, "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]], "steps": r["num_steps"],
-        "normalized_score_mean": r["normalized_score_mean"], "normalized_score_std": r["normalized_score_std"],
-        "episodes": r["episodes"], "seeds": [seed], "ms_per_action": r["ms_per_action_median"],
-        "return_mean": r["return_mean"], "guidance_scale": r["guidance_scale"],
-        "teacher_steps": best["step"], "distill_steps": best_student["step"] if r["method"] == "cp" else None,
-        "teacher_batch_size": teacher_batch, "stopped": stops,
-    } for r in results]
-    entries.append({"task": task, "planner": "behaviour_cloning", "steps": None, **{k: bc[k] for k in (
-        "normalized_score_mean", "normalized_score_std", "episodes", "return_mean")}, "seeds": [seed],
-        "ms_per_action": None, "teacher_steps": best["step"]})
+    stops = {
+        stage: ("plateau" if args.until_plateau and plateaued(c) else "cap")
+        for stage, c in (("teacher", curve), ("student", distill_curve))
+    }
+    entries = [
+        {
+            "task": task,
+            "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]],
+            "steps": r["num_steps"],
+            "normalized_score_mean": r["normalized_score_mean"],
+            "normalized_score_std": r["normalized_score_std"],
+            "episodes": r["episodes"],
+            "seeds": [seed],
+            "ms_per_action": r["ms_per_action_median"],
+            "return_mean": r["return_mean"],
+            "guidance_scale": r["guidance_scale"],
+            "teacher_steps": best["step"],
+            "distill_steps": best_student["step"] if r["method"] == "cp" else None,
+            "teacher_batch_size": teacher_batch,
+            "stopped": stops,
+        }
+        for r in results
+    ]
+    entries.append(
+        {
+            "task": task,
+            "planner": "behaviour_cloning",
+            "steps": None,
+            **{k: bc[k] for k in ("normalized_score_mean", "normalized_score_std", "episodes", "return_mean")},
+            "seeds": [seed],
+            "ms_per_action": None,
+            "teacher_steps": best["step"],
+        }
+    )
     for e in entries:
         e["score_vs_teacher_steps"] = curve
         e["score_vs_distill_steps"] = distill_curve
@@ -263,8 +371,10 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     if not entries:
         return
     fig, (ax_score, ax_time) = plt.subplots(1, 2, figsize=(10, 4.4))
-    names = {"decision_diffuser": "Decision Diffuser (Heun + CFG: 2N - 1 guided forwards)",
-             "consistency": "consistency planner (N forwards)"}
+    names = {
+        "decision_diffuser": "Decision Diffuser (Heun + CFG: 2N - 1 guided forwards)",
+        "consistency": "consistency planner (N forwards)",
+    }
     for planner, marker in (("decision_diffuser", "s"), ("consistency", "o")):
         steps = sorted({e["steps"] for e in entries if e["planner"] == planner})
         if not steps:
@@ -273,10 +383,14 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
         mean = [np.mean([e["normalized_score_mean"] for e in r]) for r in rows]
         std = [np.mean([e["normalized_score_std"] for e in r]) for r in rows]
         ax_score.errorbar(steps, mean, yerr=std, marker=marker, capsize=3, label=names[planner])
-        ax_time.plot(steps, [np.median([e["ms_per_action"] for e in r]) for r in rows], marker=marker,
-                     label=names[planner])
-    bc = [e["normalized_score_mean"] for e in payload["entries"]
-          if e["task"] == task and e["planner"] == "behaviour_cloning"]
+        ax_time.plot(
+            steps, [np.median([e["ms_per_action"] for e in r]) for r in rows], marker=marker, label=names[planner]
+        )
+    bc = [
+        e["normalized_score_mean"]
+        for e in payload["entries"]
+        if e["task"] == task and e["planner"] == "behaviour_cloning"
+    ]
     if bc:
         ax_score.axhline(np.mean(bc), color="gray", ls="--", label="behaviour cloning")
     seeds = sorted({s for e in entries for s in e["seeds"]})
@@ -300,8 +414,10 @@ def plot_training_curves(payload: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = (("score_vs_teacher_steps", "teacher training steps", "teacher: Decision Diffuser N = 20"),
-              ("score_vs_distill_steps", "distillation steps", "student: consistency planner N = 2"))
+    panels = (
+        ("score_vs_teacher_steps", "teacher training steps", "teacher: Decision Diffuser N = 20"),
+        ("score_vs_distill_steps", "distillation steps", "student: consistency planner N = 2"),
+    )
     curves = {key: {} for key, _, _ in panels}
     for e in payload["entries"]:
         for key in curves:
@@ -313,9 +429,14 @@ def plot_training_curves(payload: dict, path: Path) -> None:
     for ax, (key, xlabel, title) in zip(axes, panels):
         for (task, seeds), curve in sorted(curves[key].items()):
             points = [c for c in curve if "normalized_score_mean" in c]
-            ax.errorbar([c["step"] for c in points], [c["normalized_score_mean"] for c in points],
-                        yerr=[c["normalized_score_std"] for c in points], marker="o", capsize=3,
-                        label=f"{task} seed {','.join(map(str, seeds))}")
+            ax.errorbar(
+                [c["step"] for c in points],
+                [c["normalized_score_mean"] for c in points],
+                yerr=[c["normalized_score_std"] for c in points],
+                marker="o",
+                capsize=3,
+                label=f"{task} seed {','.join(map(str, seeds))}",
+            )
         ax.set_xlabel(f"{xlabel} (cpu preset, batch 256)")
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7)
@@ -339,32 +460,52 @@ def main(argv=None):
     parser.add_argument("--teacher-steps", type=int, default=9000)
     parser.add_argument("--eval-every", type=int, default=3000)
     parser.add_argument("--distill-steps", type=int, default=6000)
-    parser.add_argument("--until-plateau", action="store_true",
-                        help="stop each stage once its chunk score stops rising (within the standard error of the "
-                             "difference); --teacher-steps / --distill-steps are then the caps")
+    parser.add_argument(
+        "--until-plateau",
+        action="store_true",
+        help="stop each stage once its chunk score stops rising (within the standard error of the "
+        "difference); --teacher-steps / --distill-steps are then the caps",
+    )
     parser.add_argument("--distill-eval-every", type=int, default=2000, help="student chunk (0: one chunk)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--curve-episodes", type=int, default=5, help="episodes per teacher chunk score (DD N=20)")
-    parser.add_argument("--student-curve-episodes", type=int, default=20,
-                        help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)")
-    parser.add_argument("--curve-seed", type=int, default=1000,
-                        help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)")
-    parser.add_argument("--eval-envs", type=int, default=20,
-                        help="environments stepped together in an evaluation (a batch of planner calls)")
+    parser.add_argument(
+        "--student-curve-episodes",
+        type=int,
+        default=20,
+        help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)",
+    )
+    parser.add_argument(
+        "--curve-seed",
+        type=int,
+        default=1000,
+        help="evaluation seed of the chunk scores that pick the checkpoints (the table uses seed 0)",
+    )
+    parser.add_argument(
+        "--eval-envs",
+        type=int,
+        default=20,
+        help="environments stepped together in an evaluation (a batch of planner calls)",
+    )
     parser.add_argument("--max-episode-steps", type=int, default=None, help="episode cap (default: the env's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--figure-task", default="hopper-medium-expert", help="task evaluated over every N (Figure 2)")
     parser.add_argument("--figure-cp-steps", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--figure-dd-steps", nargs="+", type=int, default=[1, 2, 5, 10, 20])
     parser.add_argument("--teacher-args", nargs="*", default=[], help="extra hydra overrides of train_teacher.py")
-    parser.add_argument("--distill-distance", default="pseudo_huber", choices=["l2", "pseudo_huber"],
-                        help="the distillation distance d (pseudo-Huber scored above the paper's squared L2 on "
-                             "hopper-medium-expert: benchmarks/results/distillation_variants.json)")
+    parser.add_argument(
+        "--distill-distance",
+        default="pseudo_huber",
+        choices=["l2", "pseudo_huber"],
+        help="the distillation distance d (pseudo-Huber scored above the paper's squared L2 on "
+        "hopper-medium-expert: benchmarks/results/distillation_variants.json)",
+    )
     parser.add_argument("--distill-args", nargs="*", default=[], help="extra hydra overrides of distill.py")
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
-    parser.add_argument("--datasets-root", default=os.environ.get("MINARI_DATASETS_PATH",
-                                                                  str(Path.home() / ".minari" / "datasets")))
+    parser.add_argument(
+        "--datasets-root", default=os.environ.get("MINARI_DATASETS_PATH", str(Path.home() / ".minari" / "datasets"))
+    )
     parser.add_argument("--work-dir", default=str(ROOT / "runs" / "scores"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
     parser.add_argument("--replot", action="store_true", help="only redraw the figures from the results file")
@@ -383,16 +524,40 @@ def main(argv=None):
     runs = sorted(((t, s) for t in args.tasks for s in seeds_of(t)), key=lambda r: seeds_of(r[0]).index(r[1]))
     for task, seed in runs:
         entries = run_task(task, seed, args)
-        payload = load_json(out, None) or header("cpu", entries=[], note=(
-            "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
-            "cpu preset, trained on this machine"))
+        payload = load_json(out, None) or header(
+            "cpu",
+            entries=[],
+            note=(
+                "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
+                "cpu preset, trained on this machine"
+            ),
+        )
         now = header("cpu")
         payload.update({k: v for k, v in now.items() if k in ("command", "date", "machine", "versions")})
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]
-        settings = {k: getattr(args, k) for k in (
-            "teacher_steps", "eval_every", "distill_steps", "until_plateau", "distill_eval_every", "episodes",
-            "curve_episodes", "student_curve_episodes", "curve_seed", "eval_envs", "max_episode_steps", "data_steps",
-            "teacher_args", "distill_distance", "distill_args", "figure_task", "figure_cp_steps", "figure_dd_steps")}
+        settings = {
+            k: getattr(args, k)
+            for k in (
+                "teacher_steps",
+                "eval_every",
+                "distill_steps",
+                "until_plateau",
+                "distill_eval_every",
+                "episodes",
+                "curve_episodes",
+                "student_curve_episodes",
+                "curve_seed",
+                "eval_envs",
+                "max_episode_steps",
+                "data_steps",
+                "teacher_args",
+                "distill_distance",
+                "distill_args",
+                "figure_task",
+                "figure_cp_steps",
+                "figure_dd_steps",
+            )
+        }
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
             e["command"], e["settings"] = now["command"], settings
         payload["entries"].extend(entries)
@@ -400,8 +565,11 @@ def main(argv=None):
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})
         write_json(out, payload)
         plot_all(payload, out, args.figure_task)
-        print(f"{task} seed {seed}: " + ", ".join(
-            f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries), flush=True)
+        print(
+            f"{task} seed {seed}: "
+            + ", ".join(f"{e['planner']} N={e['steps']}: {e['normalized_score_mean']:.1f}" for e in entries),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

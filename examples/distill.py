@@ -14,6 +14,7 @@ Examples:
     python examples/distill.py teacher_checkpoint=... preset=paper logger=wandb
     torchrun --nproc_per_node 2 examples/distill.py teacher_checkpoint=... device=cpu
 """
+
 from __future__ import annotations
 
 import gc
@@ -24,13 +25,14 @@ from omegaconf import DictConfig
 from torch.nn.parallel import DistributedDataParallel
 from torchrl.objectives import SoftUpdate
 
-import utils
 from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
 from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
+
+import utils
 
 STAGE1_SECTIONS = ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics", "dataset", "config")
 
@@ -41,8 +43,13 @@ def train(cfg: DictConfig) -> str:
     source = load_checkpoint(cfg.teacher_checkpoint, require=STAGE1_SECTIONS)
     resume = utils.load_resume(cfg, "distill")
     ds = source["dataset"]
-    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), cfg.dataset.datasets_root or ds.get("datasets_root"),
-                                   cfg.dataset.cache_root, ctx=ctx)
+    data = utils.make_offline_data(
+        ds["id"],
+        ds.get("goal_key"),
+        cfg.dataset.datasets_root or ds.get("datasets_root"),
+        cfg.dataset.cache_root,
+        ctx=ctx,
+    )
     model = source["model"]
     utils.check_fits(model, data, cfg.teacher_checkpoint)
     teacher_cfg = source["config"]
@@ -54,9 +61,15 @@ def train(cfg: DictConfig) -> str:
     stats = source["return_stats"]
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
     windows = utils.make_window_buffer(
-        data, history_length=model["history_length"], horizon=model["horizon"],
-        batch_size=utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx), gamma=stats["gamma"],
-        truncation=stats["truncation"], normalizer=normalizer, generator=generator, device=ctx.device,
+        data,
+        history_length=model["history_length"],
+        horizon=model["horizon"],
+        batch_size=utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx),
+        gamma=stats["gamma"],
+        truncation=stats["truncation"],
+        normalizer=normalizer,
+        generator=generator,
+        device=ctx.device,
     )
 
     teacher = build_teacher(model)
@@ -65,9 +78,15 @@ def train(cfg: DictConfig) -> str:
     student = ConsistencyPrecond.from_teacher(teacher).requires_grad_(True).train()
     loss_cfg = cfg.loss
     loss_module = GuidedConsistencyDistillationLoss(
-        student, teacher, history_length=model["history_length"], num_scales=loss_cfg.num_scales,
-        guidance_scale_min=loss_cfg.guidance_scale_min, guidance_scale_max=loss_cfg.guidance_scale_max,
-        solver=loss_cfg.solver, distance=loss_cfg.distance, weighting=loss_cfg.weighting,
+        student,
+        teacher,
+        history_length=model["history_length"],
+        num_scales=loss_cfg.num_scales,
+        guidance_scale_min=loss_cfg.guidance_scale_min,
+        guidance_scale_max=loss_cfg.guidance_scale_max,
+        solver=loss_cfg.solver,
+        distance=loss_cfg.distance,
+        weighting=loss_cfg.weighting,
         goal_conditioned=goal_conditioned,
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
@@ -98,9 +117,16 @@ def train(cfg: DictConfig) -> str:
             "dataset": {**source["dataset"], "teacher_checkpoint": str(cfg.teacher_checkpoint)},
             "config": utils.resolved_config(cfg),
             "training": utils.training_state(
-                step, generators, stage="distill", world_size=ctx.world_size, teacher_config=teacher_cfg,
-                goal_conditioned=goal_conditioned, loss=loss_module.state_dict(), ema=ema.state_dict(),
-                optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                step,
+                generators,
+                stage="distill",
+                world_size=ctx.world_size,
+                teacher_config=teacher_cfg,
+                goal_conditioned=goal_conditioned,
+                loss=loss_module.state_dict(),
+                ema=ema.state_dict(),
+                optimizer=optimizer.state_dict(),
+                scheduler=scheduler.state_dict(),
                 logger=None if logger is None else logger.state_dict(),
             ),
         }
@@ -109,8 +135,14 @@ def train(cfg: DictConfig) -> str:
         restore_rng_state(resume["training"]["rng"], generators)
     params = [p for p in loss_module.parameters() if p.requires_grad]
     throughput = utils.Throughput(step)
-    bar = progress_bar(total=cfg.train.steps, initial=step, desc="distill", unit="step",
-               disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
+    bar = progress_bar(
+        total=cfg.train.steps,
+        initial=step,
+        desc="distill",
+        unit="step",
+        disable=not (ctx.is_main and cfg.logger.progress),
+        dynamic_ncols=True,
+    )
     with utils.StopOnSignal() as stop:
         while step < cfg.train.steps and not stop.requested:
             batch = windows.sample()
@@ -128,10 +160,16 @@ def train(cfg: DictConfig) -> str:
             bar.update(1)
             if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
                 bar.set_postfix(loss=f"{loss.item():.5f}")
-                utils.log_metrics(logger, {
-                    **{f"train/{k}": v for k, v in out.detach().items()}, "train/grad_norm": grad_norm.item(),
-                    "train/lr": scheduler.get_last_lr()[0], "time/steps_per_second": throughput(step),
-                }, step)
+                utils.log_metrics(
+                    logger,
+                    {
+                        **{f"train/{k}": v for k, v in out.detach().items()},
+                        "train/grad_norm": grad_norm.item(),
+                        "train/lr": scheduler.get_last_lr()[0],
+                        "time/steps_per_second": throughput(step),
+                    },
+                    step,
+                )
             if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
                 utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
     bar.close()

@@ -13,6 +13,7 @@ Examples:
     python examples/evaluate.py checkpoint=... planner=dd planner.num_steps=10 eval.episodes=50 eval.seeds=[0,1,2]
     python examples/evaluate.py checkpoint=... eval.compare=true
 """
+
 from __future__ import annotations
 
 import math
@@ -25,13 +26,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-import utils
 from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.data.generation.maze import private_maze_files
-from torchrl_cplan.provenance import results_header, write_json
 from torchrl_cplan.progress import progress_bar
+from torchrl_cplan.provenance import results_header, write_json
+
+import utils
 
 
 class TimedPolicy:
@@ -65,36 +67,59 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     ev = cfg.eval
     sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))} if method == "dd" else {}
     planner = TrajectoryPlanner.from_checkpoint(
-        cfg.checkpoint, method=method, num_steps=int(num_steps), device=device,
-        guidance_scale=float(cfg.planner.guidance_scale), target_return=float(cfg.planner.target_return),
-        return_plan=bool(ev.draw_plans), **sampler_options,
+        cfg.checkpoint,
+        method=method,
+        num_steps=int(num_steps),
+        device=device,
+        guidance_scale=float(cfg.planner.guidance_scale),
+        target_return=float(cfg.planner.target_return),
+        return_plan=bool(ev.draw_plans),
+        **sampler_options,
     )
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
     max_steps = int(ev.max_episode_steps or _registered_max_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)
     returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
     rounds = math.ceil(int(ev.episodes) / num_envs)
-    with utils.eval_env(checkpoint["dataset"], planner, num_envs=num_envs, parallel=ev.parallel,
-                        max_episode_steps=ev.max_episode_steps, device=device) as env, \
-            progress_bar(total=len(ev.seeds) * rounds * max_steps, desc=f"{method} N={num_steps}", unit="step",
-                 disable=not cfg.logger.progress, dynamic_ncols=True, leave=False) as bar:
+    with (
+        utils.eval_env(
+            checkpoint["dataset"],
+            planner,
+            num_envs=num_envs,
+            parallel=ev.parallel,
+            max_episode_steps=ev.max_episode_steps,
+            device=device,
+        ) as env,
+        progress_bar(
+            total=len(ev.seeds) * rounds * max_steps,
+            desc=f"{method} N={num_steps}",
+            unit="step",
+            disable=not cfg.logger.progress,
+            dynamic_ncols=True,
+            leave=False,
+        ) as bar,
+    ):
         for seed in ev.seeds:
             env.set_seed(int(seed))
             planner.set_seed(int(seed))
             for r in range(rounds):
                 start = time.perf_counter()
-                rollout = env.rollout(max_steps, policy, break_when_any_done=False,
-                                      callback=lambda *_: bar.update(1))
+                rollout = env.rollout(max_steps, policy, break_when_any_done=False, callback=lambda *_: bar.update(1))
                 env_time += time.perf_counter() - start
                 env_steps += rollout.numel()
                 ret, succ = first_episode_returns(rollout.cpu())
                 returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
                 successes.extend(np.atleast_1d(succ).tolist())
                 if plans is None and ev.draw_plans and "plan" in rollout.keys():
-                    plans = {"plan": rollout["plan"][0].cpu().numpy(),
-                             "observation": rollout["observation"][0].cpu().numpy()}
-    returns = np.asarray(returns[: int(ev.episodes) * len(ev.seeds)]) if rounds * num_envs > int(ev.episodes) \
+                    plans = {
+                        "plan": rollout["plan"][0].cpu().numpy(),
+                        "observation": rollout["observation"][0].cpu().numpy(),
+                    }
+    returns = (
+        np.asarray(returns[: int(ev.episodes) * len(ev.seeds)])
+        if rounds * num_envs > int(ev.episodes)
         else np.asarray(returns)
+    )
     task = checkpoint["dataset"].get("task")
     references = find_reference_scores(task, checkpoint["dataset"].get("reference_scores"))
     scores = None if references is None else np.asarray(normalized_score(task, returns, references))
@@ -159,8 +184,14 @@ def plot(results: list[dict], path: Path, task: str) -> None:
         if not rows:
             continue
         n = [r["num_steps"] for r in rows]
-        ax_score.errorbar(n, [r[f"{score_key}_mean"] for r in rows], yerr=[r[f"{score_key}_std"] for r in rows],
-                          marker=marker, capsize=3, label=names[method])
+        ax_score.errorbar(
+            n,
+            [r[f"{score_key}_mean"] for r in rows],
+            yerr=[r[f"{score_key}_std"] for r in rows],
+            marker=marker,
+            capsize=3,
+            label=names[method],
+        )
         ax_time.plot(n, [r["ms_per_action_median"] for r in rows], marker=marker, label=names[method])
     for ax, label in ((ax_score, "normalised score" if normalised else "return"), (ax_time, "ms per action (median)")):
         ax.set_xscale("log", base=2)
@@ -221,28 +252,43 @@ def run(cfg: DictConfig) -> dict:
     for method, _ in todo:
         needed = "student" if method == "cp" else "teacher"
         if needed not in checkpoint:
-            raise ValueError(f"planner.method={method!r} needs the {needed!r} weights, which {cfg.checkpoint!r} lacks"
-                             f" (run examples/distill.py first for the consistency planner).")
+            raise ValueError(
+                f"planner.method={method!r} needs the {needed!r} weights, which {cfg.checkpoint!r} lacks"
+                f" (run examples/distill.py first for the consistency planner)."
+            )
     logger = utils.make_logger(cfg, ctx)
     results = []
     for method, n in todo:
         result = evaluate_planner(cfg, checkpoint, method, n, ctx.device)
         results.append(result)
         prefix = "eval" if not cfg.eval.compare else f"eval/{method}"
-        scored = {} if result["normalized_score_mean"] is None else {
-            f"{prefix}/normalized_score": result["normalized_score_mean"]}
-        utils.log_metrics(logger, {
-            **scored, f"{prefix}/return": result["return_mean"], f"{prefix}/success_rate": result["success_rate"],
-            ("time" if not cfg.eval.compare else f"time/{method}") + "/ms_per_action": result["ms_per_action_median"],
-            f"{prefix}/env_steps_per_second": result["env_steps_per_second"],
-        }, step=n)
+        scored = (
+            {}
+            if result["normalized_score_mean"] is None
+            else {f"{prefix}/normalized_score": result["normalized_score_mean"]}
+        )
+        utils.log_metrics(
+            logger,
+            {
+                **scored,
+                f"{prefix}/return": result["return_mean"],
+                f"{prefix}/success_rate": result["success_rate"],
+                ("time" if not cfg.eval.compare else f"time/{method}") + "/ms_per_action": result[
+                    "ms_per_action_median"
+                ],
+                f"{prefix}/env_steps_per_second": result["env_steps_per_second"],
+            },
+            step=n,
+        )
     out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     task = checkpoint["dataset"].get("task") or checkpoint["dataset"]["id"]
-    scores_note = (f"normalised with reference returns {results[0]['reference_scores']}"
-                   if results[0]["reference_scores"] is not None else
-                   f"no reference scores are known for task {task!r}: returns only (set env.reference_scores: "
-                   f"[min, max] in the env yaml before training to normalise)")
+    scores_note = (
+        f"normalised with reference returns {results[0]['reference_scores']}"
+        if results[0]["reference_scores"] is not None
+        else f"no reference scores are known for task {task!r}: returns only (set env.reference_scores: "
+        f"[min, max] in the env yaml before training to normalise)"
+    )
     files = {}
     if cfg.eval.plot:
         files["plot"] = str(out.with_name(out.stem + "_vs_N.png"))
@@ -279,9 +325,11 @@ def format_table(summary: dict) -> str:
     key, head = ("normalized_score", "score") if normalised else ("return", "return")
     lines = [f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {head:>14s} {'success':>8s}"]
     for r in summary["results"]:
-        lines.append(f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
-                     f"{r[key + '_mean']:7.1f} ± {r[key + '_std']:4.1f} "
-                     f"{100 * r['success_rate']:7.0f}%")
+        lines.append(
+            f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
+            f"{r[key + '_mean']:7.1f} ± {r[key + '_std']:4.1f} "
+            f"{100 * r['success_rate']:7.0f}%"
+        )
     if not normalised:
         lines.append(summary["scores"])
     return "\n".join(lines)

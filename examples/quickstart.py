@@ -12,19 +12,21 @@ Each stage is the example script of the same name, composed from its own config 
 quickstart config; their checkpoints land in ``<run_dir>/{teacher,distill}/checkpoint.pt`` and a second run resumes
 or reuses them (a finished stage is skipped).
 """
+
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
+import distill
 import hydra
+import train_teacher
 from hydra import compose
 from omegaconf import DictConfig
 
-import distill
-import evaluate
-import train_teacher
 from torchrl_cplan.checkpoint import load_checkpoint
+
+import evaluate
 
 
 def _stage_done(path: Path, steps: int) -> bool:
@@ -37,8 +39,13 @@ def _stage_done(path: Path, steps: int) -> bool:
 
 
 def _compose(name: str, run_dir: Path, cfg: DictConfig, overrides) -> DictConfig:
-    common = [f"run_dir={run_dir}", f"device={cfg.device}", f"num_threads={cfg.num_threads}", f"seed={cfg.seed}",
-              f"logger={cfg.logger}"]
+    common = [
+        f"run_dir={run_dir}",
+        f"device={cfg.device}",
+        f"num_threads={cfg.num_threads}",
+        f"seed={cfg.seed}",
+        f"logger={cfg.logger}",
+    ]
     return compose(config_name=name, overrides=[*common, *overrides])
 
 
@@ -72,13 +79,15 @@ def main(cfg: DictConfig) -> None:
     if not _stage_done(student_path, distill_cfg.train.steps):
         t = time.perf_counter()
         resume = [f"checkpoint.resume={student_path.is_file()}"]
-        distill.train(_compose("distill", run_dir / "distill", cfg,
-                               [f"teacher_checkpoint={teacher_path}", *cfg.distill, *resume]))
+        distill.train(
+            _compose("distill", run_dir / "distill", cfg, [f"teacher_checkpoint={teacher_path}", *cfg.distill, *resume])
+        )
         timings["distill"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    summary = evaluate.run(_compose("evaluate", run_dir / "evaluate", cfg,
-                                    [f"checkpoint={student_path}", *cfg.evaluate]))
+    summary = evaluate.run(
+        _compose("evaluate", run_dir / "evaluate", cfg, [f"checkpoint={student_path}", *cfg.evaluate])
+    )
     timings["evaluate"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
 

@@ -17,6 +17,7 @@ Examples:
     torchrun --nproc_per_node 2 examples/train_teacher.py device=cpu  # DistributedDataParallel (gloo)
     python examples/train_teacher.py run_dir=runs/teacher/X checkpoint.resume=true
 """
+
 from __future__ import annotations
 
 import gc
@@ -26,26 +27,30 @@ import torch
 from omegaconf import DictConfig
 from torch.nn.parallel import DistributedDataParallel
 
-import utils
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss
 from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
 
+import utils
+
 
 def train(cfg: DictConfig) -> str:
     """Runs stage 1 and returns the checkpoint path."""
     ctx = utils.setup(cfg)
-    data = utils.make_offline_data(cfg.env.dataset_id, cfg.env.goal_key, cfg.env.datasets_root, cfg.env.cache_root,
-                                   ctx=ctx)
+    data = utils.make_offline_data(
+        cfg.env.dataset_id, cfg.env.goal_key, cfg.env.datasets_root, cfg.env.cache_root, ctx=ctx
+    )
     resume = utils.load_resume(cfg, "teacher")
     model = utils.make_model_config(cfg, data)
     if resume is not None:
         utils.check_fits(resume["model"], data, cfg.checkpoint.path)
         if resume["model"] != model:
-            raise ValueError(f"checkpoint.resume: the network/window config differs from the one in "
-                             f"{cfg.checkpoint.path!r} ({resume['model']} vs {model}).")
+            raise ValueError(
+                f"checkpoint.resume: the network/window config differs from the one in "
+                f"{cfg.checkpoint.path!r} ({resume['model']} vs {model})."
+            )
         normalizer = Normalizer.from_state_dict(resume["normalizer"])
     else:
         normalizer = data.fit_normalizer(cfg.replay_buffer.normalizer)
@@ -54,24 +59,37 @@ def train(cfg: DictConfig) -> str:
     batch_size = utils.per_rank_batch(rb_cfg.batch_size, ctx)
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
     windows = utils.make_window_buffer(
-        data, history_length=rb_cfg.history_length, horizon=rb_cfg.horizon, batch_size=batch_size,
-        gamma=rb_cfg.gamma, truncation=rb_cfg.truncation, normalizer=normalizer, generator=generator,
+        data,
+        history_length=rb_cfg.history_length,
+        horizon=rb_cfg.horizon,
+        batch_size=batch_size,
+        gamma=rb_cfg.gamma,
+        truncation=rb_cfg.truncation,
+        normalizer=normalizer,
+        generator=generator,
         device=ctx.device,
     )
-    transitions = data.transitions(batch_size=batch_size, normalizer=normalizer, device=ctx.device,
-                                   generator=generator)
+    transitions = data.transitions(batch_size=batch_size, normalizer=normalizer, device=ctx.device, generator=generator)
 
     teacher = build_teacher(model).to(ctx.device)
     inverse_dynamics = build_inverse_dynamics(model).to(ctx.device)
     objective = utils.TeacherObjective(
-        EDMLoss(teacher, history_length=rb_cfg.history_length, p_uncond=cfg.loss.p_uncond, P_mean=cfg.loss.P_mean,
-                P_std=cfg.loss.P_std, goal_conditioned=cfg.loss.goal_conditioned),
+        EDMLoss(
+            teacher,
+            history_length=rb_cfg.history_length,
+            p_uncond=cfg.loss.p_uncond,
+            P_mean=cfg.loss.P_mean,
+            P_std=cfg.loss.P_std,
+            goal_conditioned=cfg.loss.goal_conditioned,
+        ),
         InverseDynamicsLoss(inverse_dynamics),
         cfg.loss.inverse_dynamics_weight,
     )
     optimizer, scheduler = utils.make_optimizer(cfg.optim, objective.parameters())
-    emas = {"teacher": ExponentialMovingAverage(teacher, cfg.optim.ema_decay),
-            "inverse_dynamics": ExponentialMovingAverage(inverse_dynamics, cfg.optim.ema_decay)}
+    emas = {
+        "teacher": ExponentialMovingAverage(teacher, cfg.optim.ema_decay),
+        "inverse_dynamics": ExponentialMovingAverage(inverse_dynamics, cfg.optim.ema_decay),
+    }
     step, logger_state = 0, None
     if resume is not None:
         tr = resume["training"]
@@ -99,10 +117,15 @@ def train(cfg: DictConfig) -> str:
             "dataset": utils.dataset_section(cfg.env, data),
             "config": utils.resolved_config(cfg),
             "training": utils.training_state(
-                step, generators, stage="teacher", world_size=ctx.world_size,
-                teacher=teacher.state_dict(), inverse_dynamics=inverse_dynamics.state_dict(),
+                step,
+                generators,
+                stage="teacher",
+                world_size=ctx.world_size,
+                teacher=teacher.state_dict(),
+                inverse_dynamics=inverse_dynamics.state_dict(),
                 ema={name: ema.state_dict() for name, ema in emas.items()},
-                optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                optimizer=optimizer.state_dict(),
+                scheduler=scheduler.state_dict(),
                 logger=None if logger is None else logger.state_dict(),
             ),
         }
@@ -111,8 +134,14 @@ def train(cfg: DictConfig) -> str:
         restore_rng_state(resume["training"]["rng"], generators)
     params = list(objective.parameters())
     throughput = utils.Throughput(step)
-    bar = progress_bar(total=cfg.train.steps, initial=step, desc="teacher", unit="step",
-               disable=not (ctx.is_main and cfg.logger.progress), dynamic_ncols=True)
+    bar = progress_bar(
+        total=cfg.train.steps,
+        initial=step,
+        desc="teacher",
+        unit="step",
+        disable=not (ctx.is_main and cfg.logger.progress),
+        dynamic_ncols=True,
+    )
     with utils.StopOnSignal() as stop:
         while step < cfg.train.steps and not stop.requested:
             batch, trans = windows.sample(), transitions.sample()
@@ -129,11 +158,17 @@ def train(cfg: DictConfig) -> str:
             bar.update(1)
             if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
                 bar.set_postfix(loss=f"{loss.item():.4f}", edm=f"{metrics['loss_edm'].item():.4f}")
-                utils.log_metrics(logger, {
-                    **{f"train/{k}": v for k, v in metrics.items()}, "train/loss": loss.item(),
-                    "train/grad_norm": grad_norm.item(), "train/lr": scheduler.get_last_lr()[0],
-                    "time/steps_per_second": throughput(step),
-                }, step)
+                utils.log_metrics(
+                    logger,
+                    {
+                        **{f"train/{k}": v for k, v in metrics.items()},
+                        "train/loss": loss.item(),
+                        "train/grad_norm": grad_norm.item(),
+                        "train/lr": scheduler.get_last_lr()[0],
+                        "time/steps_per_second": throughput(step),
+                    },
+                    step,
+                )
             if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
                 utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
     bar.close()

@@ -4,6 +4,7 @@ Every factory takes a section of the hydra config; the scripts own the gradient-
 before any training starts: a dataset that is not there, a checkpoint that is missing or whose networks do not fit
 the data (state or action size), or a config key that does not exist (hydra's struct mode) all fail at once.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -16,8 +17,8 @@ from typing import Any, Mapping
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
-from torchrl._utils import logger as torchrl_logger
 from torch import nn
+from torchrl._utils import logger as torchrl_logger
 
 from torchrl_cplan.checkpoint import load_checkpoint, model_config, save_checkpoint
 from torchrl_cplan.data import Normalizer, OfflineDataset, load_dataset
@@ -25,9 +26,9 @@ from torchrl_cplan.trainers import (
     DistributedContext,
     capture_rng_state,
     init_distributed,
-    make_logger as _make_logger,
     warmup_schedule,
 )
+from torchrl_cplan.trainers import make_logger as _make_logger
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
@@ -77,8 +78,10 @@ def goal_augmented(data: OfflineDataset, goal_key: str) -> OfflineDataset:
     steps = data.steps
     for key in (goal_key, ("next", goal_key)):
         if key not in steps.keys(include_nested=True):
-            raise KeyError(f"Dataset {data.dataset_id!r} has no key {key!r} to append to the states "
-                           f"(env.goal_key={goal_key!r}); found {sorted(map(str, steps.keys(True, True)))}.")
+            raise KeyError(
+                f"Dataset {data.dataset_id!r} has no key {key!r} to append to the states "
+                f"(env.goal_key={goal_key!r}); found {sorted(map(str, steps.keys(True, True)))}."
+            )
     n = steps.batch_size
     new = steps.select(*[k for k in steps.keys() if k not in ("observation", "next")]).to_tensordict()
     new["observation"] = torch.cat([steps["observation"], steps[goal_key]], -1)
@@ -89,8 +92,13 @@ def goal_augmented(data: OfflineDataset, goal_key: str) -> OfflineDataset:
     return OfflineDataset(new, data.episodes, data.dataset_id, data.metadata, data.cache_path)
 
 
-def make_offline_data(dataset_id: str, goal_key: str | None = None, datasets_root: str | None = None,
-                      cache_root: str | None = None, ctx: DistributedContext | None = None) -> OfflineDataset:
+def make_offline_data(
+    dataset_id: str,
+    goal_key: str | None = None,
+    datasets_root: str | None = None,
+    cache_root: str | None = None,
+    ctx: DistributedContext | None = None,
+) -> OfflineDataset:
     """Loads the dataset (a clear ``FileNotFoundError`` naming how to generate it when it is not there).
 
     Under torchrun the main rank converts (or opens) the cache first and the other ranks open it after a barrier, so
@@ -130,11 +138,29 @@ def _as_list(value):
     return None if value is None else [float(v) for v in value]
 
 
-def make_window_buffer(data: OfflineDataset, *, history_length: int, horizon: int, batch_size: int, gamma: float,
-                       truncation: str, normalizer: Normalizer, generator: torch.Generator, device):
+def make_window_buffer(
+    data: OfflineDataset,
+    *,
+    history_length: int,
+    horizon: int,
+    batch_size: int,
+    gamma: float,
+    truncation: str,
+    normalizer: Normalizer,
+    generator: torch.Generator,
+    device,
+):
     """The TorchRL replay buffer of ``[B, C + H, D]`` windows (see :mod:`torchrl_cplan.data.windows`)."""
-    return data.windows(history_length=history_length, horizon=horizon, batch_size=batch_size, gamma=gamma,
-                        truncation=truncation, normalizer=normalizer, device=device, generator=generator)
+    return data.windows(
+        history_length=history_length,
+        horizon=horizon,
+        batch_size=batch_size,
+        gamma=gamma,
+        truncation=truncation,
+        normalizer=normalizer,
+        device=device,
+        generator=generator,
+    )
 
 
 def per_rank_batch(batch_size: int, ctx: DistributedContext) -> int:
@@ -149,11 +175,19 @@ def make_model_config(cfg: DictConfig, data: OfflineDataset) -> dict:
     """The checkpoint's ``model`` section from the ``network`` and ``replay_buffer`` groups and the data."""
     net, rb = cfg.network, cfg.replay_buffer
     return model_config(
-        data.obs_dim, data.action_dim, history_length=rb.history_length, horizon=rb.horizon, dim=net.dim,
-        dim_mults=tuple(net.dim_mults), kernel_size=net.kernel_size,
+        data.obs_dim,
+        data.action_dim,
+        history_length=rb.history_length,
+        horizon=rb.horizon,
+        dim=net.dim,
+        dim_mults=tuple(net.dim_mults),
+        kernel_size=net.kernel_size,
         inverse_dynamics_hidden=tuple(net.inverse_dynamics_hidden),
-        action_low=net.action_low, action_high=net.action_high,
-        sigma_data=net.sigma_data, sigma_min=net.sigma_min, sigma_max=net.sigma_max,
+        action_low=net.action_low,
+        action_high=net.action_high,
+        sigma_data=net.sigma_data,
+        sigma_min=net.sigma_min,
+        sigma_max=net.sigma_max,
     )
 
 
@@ -212,8 +246,9 @@ def grad_norm_clip(params, max_norm: float | None) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------------------------- logging
-def make_logger(cfg: DictConfig, ctx: DistributedContext, state_dict: Mapping | None = None,
-                resume_step: int | None = None):
+def make_logger(
+    cfg: DictConfig, ctx: DistributedContext, state_dict: Mapping | None = None, resume_step: int | None = None
+):
     """The TorchRL logger of rank 0 (others log nothing), with the full resolved config.
 
     ``resume_step``: the step a run resumes from; csv rows the interrupted run logged after it are dropped.
@@ -221,8 +256,16 @@ def make_logger(cfg: DictConfig, ctx: DistributedContext, state_dict: Mapping | 
     if not ctx.is_main or cfg.logger.backend in (None, "", "none"):
         return None
     lg = cfg.logger
-    return _make_logger(lg.backend, lg.log_dir, lg.exp_name, project=lg.project, mode=lg.mode,
-                        config=resolved_config(cfg), state_dict=state_dict, resume_step=resume_step)
+    return _make_logger(
+        lg.backend,
+        lg.log_dir,
+        lg.exp_name,
+        project=lg.project,
+        mode=lg.mode,
+        config=resolved_config(cfg),
+        state_dict=state_dict,
+        resume_step=resume_step,
+    )
 
 
 def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
@@ -240,8 +283,10 @@ def load_resume(cfg: DictConfig, stage: str) -> dict | None:
     payload = load_checkpoint(cfg.checkpoint.path, require=("model", "training"))
     found = payload["training"].get("stage")
     if found != stage:
-        raise ValueError(f"Checkpoint {cfg.checkpoint.path!r} was written by the {found!r} stage, not {stage!r}: "
-                         f"it cannot be resumed here.")
+        raise ValueError(
+            f"Checkpoint {cfg.checkpoint.path!r} was written by the {found!r} stage, not {stage!r}: "
+            f"it cannot be resumed here."
+        )
     return payload
 
 
@@ -287,8 +332,9 @@ def write_checkpoint(path: str | os.PathLike, payload: dict, ctx: DistributedCon
     ctx.barrier()
 
 
-def finish(cfg: DictConfig, payload: dict, module: nn.Module, ctx: DistributedContext, *, interrupted: bool,
-           step: int) -> str:
+def finish(
+    cfg: DictConfig, payload: dict, module: nn.Module, ctx: DistributedContext, *, interrupted: bool, step: int
+) -> str:
     """End of a training stage: the final checkpoint, the replica check, then ``KeyboardInterrupt`` if interrupted."""
     write_checkpoint(cfg.checkpoint.path, payload, ctx)
     check_replicas(module, ctx, f"{cfg.run_dir}/replicas.json")
@@ -349,8 +395,15 @@ def _base_env(gym_id: str, gym_kwargs: Mapping, max_episode_steps: int | None, d
     return GymEnv(gym_id, device=device, **kwargs)
 
 
-def make_eval_env(dataset: Mapping, planner, *, num_envs: int = 1, parallel: bool = False,
-                  max_episode_steps: int | None = None, device="cpu"):
+def make_eval_env(
+    dataset: Mapping,
+    planner,
+    *,
+    num_envs: int = 1,
+    parallel: bool = False,
+    max_episode_steps: int | None = None,
+    device="cpu",
+):
     """The evaluation environment of a checkpoint's ``dataset`` section, batched, with the planner's transforms.
 
     ``SerialEnv`` (or ``ParallelEnv``) of ``num_envs`` Gym environments, float32 observations, the goal appended
@@ -374,8 +427,10 @@ def make_eval_env(dataset: Mapping, planner, *, num_envs: int = 1, parallel: boo
     obs_dim = env.observation_spec["observation"].shape[-1]
     if obs_dim != planner.obs_dim:
         env.close()
-        raise ValueError(f"Environment {env_info['gym_id']!r} gives {obs_dim}-d states (goal_key={goal_key!r}), "
-                         f"the checkpoint's networks take {planner.obs_dim}-d states.")
+        raise ValueError(
+            f"Environment {env_info['gym_id']!r} gives {obs_dim}-d states (goal_key={goal_key!r}), "
+            f"the checkpoint's networks take {planner.obs_dim}-d states."
+        )
     env.append_transform(planner.make_env_transforms())
     return env.to(device) if str(device) != "cpu" else env
 

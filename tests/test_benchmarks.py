@@ -1,4 +1,5 @@
 """The benchmark scripts run and write results files with the fields the README quotes (tiny settings)."""
+
 import json
 import subprocess
 import sys
@@ -12,10 +13,31 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_latency_script_writes_its_fields(tmp_path):
     out = tmp_path / "latency.json"
     subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "latency.py"), "--networks", "cpu", "--batches", "1",
-         "--dd-steps", "1", "20", "--cp-steps", "1", "2", "--min-calls", "2", "--min-seconds", "0", "--threads", "1",
-         "--out", str(out)],
-        check=True, capture_output=True, timeout=300,
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "latency.py"),
+            "--networks",
+            "cpu",
+            "--batches",
+            "1",
+            "--dd-steps",
+            "1",
+            "20",
+            "--cp-steps",
+            "1",
+            "2",
+            "--min-calls",
+            "2",
+            "--min-seconds",
+            "0",
+            "--threads",
+            "1",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
     )
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds"} <= set(result)
@@ -44,18 +66,32 @@ def _payload():
     rng = np.random.default_rng(0)
     episodes, entries = {}, []
     for seed in (0, 1):
-        for planner, steps, ms in (("decision_diffuser", 20, 120.0), ("consistency", 1, 8.0),
-                                   ("consistency", 2, 12.0), ("behaviour_cloning", None, None)):
+        for planner, steps, ms in (
+            ("decision_diffuser", 20, 120.0),
+            ("consistency", 1, 8.0),
+            ("consistency", 2, 12.0),
+            ("behaviour_cloning", None, None),
+        ):
             scores = rng.normal(50 + 10 * seed + (steps or 0), 5, size=20)
             episodes.setdefault((planner, steps), []).append(scores)
-            entries.append({"task": "hopper-medium-expert", "planner": planner, "steps": steps, "seeds": [seed],
-                            "normalized_score_mean": float(scores.mean()), "normalized_score_std": float(scores.std()),
-                            "episodes": 20, "ms_per_action": ms, "teacher_steps": 9000,
-                            "distill_steps": 6000 if planner == "consistency" else None,
-                            "score_vs_teacher_steps": [{"step": 3000, "normalized_score_mean": 30.0,
-                                                        "normalized_score_std": 4.0, "episodes": 5},
-                                                       {"step": 6000, "normalized_score_mean": 45.0,
-                                                        "normalized_score_std": 3.0, "episodes": 5}]})
+            entries.append(
+                {
+                    "task": "hopper-medium-expert",
+                    "planner": planner,
+                    "steps": steps,
+                    "seeds": [seed],
+                    "normalized_score_mean": float(scores.mean()),
+                    "normalized_score_std": float(scores.std()),
+                    "episodes": 20,
+                    "ms_per_action": ms,
+                    "teacher_steps": 9000,
+                    "distill_steps": 6000 if planner == "consistency" else None,
+                    "score_vs_teacher_steps": [
+                        {"step": 3000, "normalized_score_mean": 30.0, "normalized_score_std": 4.0, "episodes": 5},
+                        {"step": 6000, "normalized_score_mean": 45.0, "normalized_score_std": 3.0, "episodes": 5},
+                    ],
+                }
+            )
     return {"date": "2026-12-13", "entries": entries}, episodes
 
 
@@ -71,15 +107,19 @@ def test_report_pools_seeds_exactly():
         assert std == pytest.approx(np.concatenate(arrays).std())
     text = report.table(payload)
     row = next(line for line in text.splitlines() if line.startswith("| hopper-medium-expert"))
-    cp2, dd20, bc = (np.mean([a.mean() for a in episodes[k]])
-                     for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None)))
+    cp2, dd20, bc = (
+        np.mean([a.mean() for a in episodes[k]])
+        for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None))
+    )
     gaps = [np.mean(episodes[("consistency", 2)][s]) - np.mean(episodes[("decision_diffuser", 20)][s]) for s in (0, 1)]
     se = np.std(gaps, ddof=1) / np.sqrt(2)  # two training seeds: the standard error over the seeds' gaps
     assert f"| {cp2 - dd20:+.1f} ± {se:.1f} | {cp2 - bc:+.1f} |" in row
     assert "| 0,1 | 9000 / 6000 | 2.2% |" in row and "111.8 / 107.5 / 52.5" in row  # 9000 x 256 / (2e5 x 512)
     assert "D4RL-style" in text
-    assert (f"hopper-medium-expert, CP2 − DD20 per training seed: seed 0 {gaps[0]:+.1f}, seed 1 {gaps[1]:+.1f}; "
-            f"over the 2 seeds {np.mean(gaps):+.1f} ± {np.std(gaps, ddof=1):.1f}") in text
+    assert (
+        f"hopper-medium-expert, CP2 − DD20 per training seed: seed 0 {gaps[0]:+.1f}, seed 1 {gaps[1]:+.1f}; "
+        f"over the 2 seeds {np.mean(gaps):+.1f} ± {np.std(gaps, ddof=1):.1f}"
+    ) in text
     one_seed = [e for e in payload["entries"] if e["seeds"] == [0]]  # one seed: the episodes' standard error
     cp, dd = episodes[("consistency", 2)][0], episodes[("decision_diffuser", 20)][0]
     assert report.gap_standard_error(one_seed) == pytest.approx(np.sqrt(cp.var() / 20 + dd.var() / 20))
@@ -112,21 +152,62 @@ def test_score_against_steps_plot(tmp_path):
     out.parent.mkdir()
     out.write_text(json.dumps(payload))
     scores.main(["--replot", "--out", str(out)])  # redraws, trains nothing
-    assert {p.name for p in out.parent.iterdir()} == {"scores.json", "scores_vs_steps.png",
-                                                      "scores_vs_training_steps.png"}
+    assert {p.name for p in out.parent.iterdir()} == {
+        "scores.json",
+        "scores_vs_steps.png",
+        "scores_vs_training_steps.png",
+    }
 
 
 def test_scores_pipeline_tiny_and_resumes(tmp_path):
     """Every stage of benchmarks/scores.py on a tiny PointMaze run; a second run redoes nothing."""
     out, work = tmp_path / "scores.json", tmp_path / "work"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "scores.py"), "--tasks", "pointmaze-umaze", "--seeds", "0",
-           "--data-steps", "3000", "--teacher-steps", "4", "--eval-every", "2", "--distill-steps", "4",
-           "--distill-eval-every", "2", "--episodes", "2", "--curve-episodes", "1", "--max-episode-steps", "5",
-           "--student-curve-episodes", "2",
-           "--threads", "1", "--figure-task", "pointmaze-umaze", "--figure-cp-steps", "1", "2",
-           "--figure-dd-steps", "2", "--datasets-root", str(tmp_path / "datasets"), "--work-dir", str(work),
-           "--out", str(out), "--teacher-args", "replay_buffer.batch_size=8", "network.dim=8",
-           "--distill-args", "replay_buffer.batch_size=8"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "scores.py"),
+        "--tasks",
+        "pointmaze-umaze",
+        "--seeds",
+        "0",
+        "--data-steps",
+        "3000",
+        "--teacher-steps",
+        "4",
+        "--eval-every",
+        "2",
+        "--distill-steps",
+        "4",
+        "--distill-eval-every",
+        "2",
+        "--episodes",
+        "2",
+        "--curve-episodes",
+        "1",
+        "--max-episode-steps",
+        "5",
+        "--student-curve-episodes",
+        "2",
+        "--threads",
+        "1",
+        "--figure-task",
+        "pointmaze-umaze",
+        "--figure-cp-steps",
+        "1",
+        "2",
+        "--figure-dd-steps",
+        "2",
+        "--datasets-root",
+        str(tmp_path / "datasets"),
+        "--work-dir",
+        str(work),
+        "--out",
+        str(out),
+        "--teacher-args",
+        "replay_buffer.batch_size=8",
+        "network.dim=8",
+        "--distill-args",
+        "replay_buffer.batch_size=8",
+    ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
@@ -136,8 +217,17 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
     assert got == {("decision_diffuser", 2), ("consistency", 1), ("consistency", 2), ("behaviour_cloning", None)}
     for e in result["entries"]:
-        assert {"task", "planner", "steps", "normalized_score_mean", "normalized_score_std", "episodes", "seeds",
-                "ms_per_action", "command"} <= set(e)
+        assert {
+            "task",
+            "planner",
+            "steps",
+            "normalized_score_mean",
+            "normalized_score_std",
+            "episodes",
+            "seeds",
+            "ms_per_action",
+            "command",
+        } <= set(e)
         assert e["episodes"] == 2 and e["seeds"] == [0]
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [2, 4]
@@ -146,14 +236,17 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["settings"] == result["settings"]
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
-    assert (out.with_name("scores_vs_steps.png")).is_file() and (out.with_name("scores_vs_training_steps.png")).is_file()
+    assert (out.with_name("scores_vs_steps.png")).is_file() and (
+        out.with_name("scores_vs_training_steps.png")
+    ).is_file()
     log = (run_dir / "log.txt").read_text()
     assert "examples/distill.py" in log and "loss.distance=pseudo_huber" in log
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     assert (run_dir / "log.txt").read_text() == log  # resumed: no stage ran again
     again = json.loads(out.read_text())["entries"]
     assert [(e["planner"], e["steps"], e["normalized_score_mean"]) for e in again] == [
-        (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]]
+        (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]
+    ]
 
 
 def test_plateau_rule_against_its_standard_error():
@@ -174,9 +267,11 @@ def test_plateau_rule_against_its_standard_error():
 def test_train_in_chunks_stops_on_plateau(tmp_path):
     """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap."""
     scores = _load("scores")
-    trainer = ("import sys; from torchrl_cplan.checkpoint import save_checkpoint; "
-               "step = int(sys.argv[1].split('=')[1]); "
-               f"save_checkpoint({str(tmp_path / 'ckpt' / 'checkpoint.pt')!r}, {{'training': {{'step': step}}}})")
+    trainer = (
+        "import sys; from torchrl_cplan.checkpoint import save_checkpoint; "
+        "step = int(sys.argv[1].split('=')[1]); "
+        f"save_checkpoint({str(tmp_path / 'ckpt' / 'checkpoint.pt')!r}, {{'training': {{'step': step}}}})"
+    )
     (tmp_path / "ckpt").mkdir()
     by_step = {1: 10.0, 2: 30.0, 3: 30.5, 4: 60.0}
 
@@ -187,8 +282,9 @@ def test_train_in_chunks_stops_on_plateau(tmp_path):
         ckpt = tmp_path / name / "checkpoint.pt"
         ckpt.parent.mkdir()
         cmd = [sys.executable, "-c", trainer.replace(str(tmp_path / "ckpt"), str(ckpt.parent))]
-        return scores.train_in_chunks("t", cmd, ckpt, 1, 4, tmp_path / f"{name}.json", score, 4,
-                                      tmp_path / f"{name}.log", until_plateau)
+        return scores.train_in_chunks(
+            "t", cmd, ckpt, 1, 4, tmp_path / f"{name}.json", score, 4, tmp_path / f"{name}.log", until_plateau
+        )
 
     assert [c["step"] for c in chunks(True, "a")] == [1, 2, 3]  # 30 -> 30.5 is within sqrt(2 / 4) = 0.71
     assert [c["step"] for c in chunks(False, "b")] == [1, 2, 3, 4]
@@ -202,24 +298,61 @@ def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
 
     def student(name, step, distance, lr):
         path = tmp_path / f"{name}.pt"
-        save_checkpoint(path, {"config": {"loss": {"distance": distance, "weighting": "uniform", "num_scales": 40},
-                                          "optim": {"lr": lr}, "teacher_checkpoint": str(tmp_path / "t.pt")},
-                               "training": {"stage": "distill", "step": step}})
+        save_checkpoint(
+            path,
+            {
+                "config": {
+                    "loss": {"distance": distance, "weighting": "uniform", "num_scales": 40},
+                    "optim": {"lr": lr},
+                    "teacher_checkpoint": str(tmp_path / "t.pt"),
+                },
+                "training": {"stage": "distill", "step": step},
+            },
+        )
         return path
 
     def results(name, checkpoint, step, seeds=(0,), method="cp"):
         path = tmp_path / f"{name}.json"
-        rows = [{"method": method, "num_steps": n, "normalized_score_mean": 40.0 + n, "normalized_score_std": 5.0,
-                 "episodes": 20, "seeds": list(seeds)} for n in (1, 2)]
-        path.write_text(json.dumps({"checkpoint": str(checkpoint), "results": rows,
-                                    "checkpoint_training": {"stage": "distill", "step": step}}))
+        rows = [
+            {
+                "method": method,
+                "num_steps": n,
+                "normalized_score_mean": 40.0 + n,
+                "normalized_score_std": 5.0,
+                "episodes": 20,
+                "seeds": list(seeds),
+            }
+            for n in (1, 2)
+        ]
+        path.write_text(
+            json.dumps(
+                {
+                    "checkpoint": str(checkpoint),
+                    "results": rows,
+                    "checkpoint_training": {"stage": "distill", "step": step},
+                }
+            )
+        )
         return path
 
     a, b = student("a", 2000, "l2", 3e-4), student("b", 4000, "pseudo_huber", 1e-4)
     out = tmp_path / "variants.json"
-    payload = variants.main(["--variant", "L2", str(results("ra", a, 2000)), str(a),
-                             "--variant", "pseudo-Huber", str(results("rb", b, 4000)), str(b),
-                             "--teacher-eval", str(results("dd", a, 2000, method="dd")), "--out", str(out)])
+    payload = variants.main(
+        [
+            "--variant",
+            "L2",
+            str(results("ra", a, 2000)),
+            str(a),
+            "--variant",
+            "pseudo-Huber",
+            str(results("rb", b, 4000)),
+            str(b),
+            "--teacher-eval",
+            str(results("dd", a, 2000, method="dd")),
+            "--out",
+            str(out),
+        ]
+    )
     assert json.loads(out.read_text()) == payload and {"command", "machine", "versions"} <= set(payload)
     got = {(e["variant"], e["steps"]): (e["distance"], e["lr"], e["distill_steps"]) for e in payload["entries"]}
     assert got[("L2", 2)] == ("l2", 3e-4, 2000) and got[("pseudo-Huber", 1)] == ("pseudo_huber", 1e-4, 4000)
@@ -227,5 +360,10 @@ def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
     with pytest.raises(ValueError, match="step 4000.*step 2000"):  # the results scored another checkpoint
         variants.collect([("moved", str(results("rc", b, 2000)), str(b))], None)
     with pytest.raises(ValueError, match="same episodes"):
-        variants.collect([("L2", str(results("ra", a, 2000)), str(a)),
-                          ("other seed", str(results("rd", b, 4000, seeds=(1,))), str(b))], None)
+        variants.collect(
+            [
+                ("L2", str(results("ra", a, 2000)), str(a)),
+                ("other seed", str(results("rd", b, 4000, seeds=(1,))), str(b)),
+            ],
+            None,
+        )

@@ -1,4 +1,5 @@
 """torchrl_cplan.checkpoint: integrity digests written with every checkpoint and checked on every load."""
+
 import zipfile
 
 import pytest
@@ -9,9 +10,12 @@ from torchrl_cplan.checkpoint import FORMAT, load_checkpoint, save_checkpoint, t
 
 def _payload():
     g = torch.Generator().manual_seed(0)
-    return {"model": {"obs_dim": 3}, "teacher": {"w": torch.randn(64, 64, generator=g), "b": torch.zeros(64)},
-            "inverse_dynamics": {"w": torch.randn(32, 8, generator=g)},
-            "training": {"step": 7, "rng": [torch.arange(10, dtype=torch.uint8)], "flag": torch.tensor([True])}}
+    return {
+        "model": {"obs_dim": 3},
+        "teacher": {"w": torch.randn(64, 64, generator=g), "b": torch.zeros(64)},
+        "inverse_dynamics": {"w": torch.randn(32, 8, generator=g)},
+        "training": {"step": 7, "rng": [torch.arange(10, dtype=torch.uint8)], "flag": torch.tensor([True])},
+    }
 
 
 def _garble(path, storage_bytes, count=256):
@@ -41,8 +45,12 @@ class TestDigests:
     def test_digest_sees_values_dtypes_shapes_and_names(self):
         base = {"w": torch.ones(4)}
         assert tensor_digest(base) == tensor_digest({"w": torch.ones(4)})
-        for other in ({"w": torch.ones(4, dtype=torch.float64)}, {"w": torch.ones(2, 2)}, {"v": torch.ones(4)},
-                      {"w": torch.tensor([1.0, 1.0, 1.0, 1.0 + 1e-7])}):
+        for other in (
+            {"w": torch.ones(4, dtype=torch.float64)},
+            {"w": torch.ones(2, 2)},
+            {"v": torch.ones(4)},
+            {"w": torch.tensor([1.0, 1.0, 1.0, 1.0 + 1e-7])},
+        ):
             assert tensor_digest(other) != tensor_digest(base)
         assert tensor_digest({"step": 3, "name": "x"}) is None
 

@@ -1,4 +1,5 @@
 """The ``cplan`` command line: help, listing, a tiny ``data make`` as a subprocess, clear errors."""
+
 import os
 import subprocess
 import sys
@@ -13,10 +14,19 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(*args, root):
-    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
-           "MINARI_DATASETS_PATH": str(root)}
-    return subprocess.run([sys.executable, "-m", "torchrl_cplan.cli", *args], capture_output=True, text=True,
-                          env=env, cwd=REPO, timeout=120)
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+        "MINARI_DATASETS_PATH": str(root),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "torchrl_cplan.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=120,
+    )
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["data", "--help"], ["data", "make", "--help"]])

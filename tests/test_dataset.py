@@ -8,8 +8,7 @@ import pytest
 import torch
 from tensordict import MemoryMappedTensor
 
-from torchrl_cplan.data import OfflineDataset, load_dataset
-from torchrl_cplan.data import _cache, _minari_io
+from torchrl_cplan.data import OfflineDataset, _cache, _minari_io, load_dataset
 from torchrl_cplan.data._synthetic import write_synthetic_minari
 
 LENGTHS = [1500, 4, 700, 1, 800]  # 3005 steps; a 1-step and a 4-step episode
@@ -168,8 +167,11 @@ class TestLoadDataset:
         meta = json.loads(meta_path.read_text())
         meta["total_episodes"] = 11
         meta_path.write_text(json.dumps(meta))
-        with pytest.raises(ValueError, match=r"main_data.hdf5 has no readable key /episode_2, but .*metadata.json "
-                                             r"claims total_episodes=11"):
+        with pytest.raises(
+            ValueError,
+            match=r"main_data.hdf5 has no readable key /episode_2, but .*metadata.json "
+            r"claims total_episodes=11",
+        ):
             load_dataset("test/box-v0")
 
     @pytest.mark.parametrize("key", ["observations", "actions", "rewards"])

@@ -5,6 +5,7 @@ four directions. Returns: 1 for the two "east/north" modes, 0 for "west/south". 
 distribution is bimodal, so a sample must pick a mode: the conditional MEAN (what an undistilled teacher gives in
 one step) lies between the two modes, much closer to the start.
 """
+
 import math
 
 import pytest
@@ -86,10 +87,15 @@ def test_student_matches_teacher_in_one_and_two_steps(trained):
     inpaint = lambda y: inpaint_history(y, history)  # noqa: E731
     x_T = 80.0 * torch.randn(1000, C + H, D, generator=gen)
     samples = {
-        "heun18": heun_sampler(teacher, x_T, karras_sigmas(18).flip(0), return_to_go=R, guidance_scale=1.0, inpaint=inpaint),
-        "cm1": consistency_sampler(student, x_T, [80.0], return_to_go=R, guidance_scale=1.0, inpaint=inpaint, generator=gen),
-        "cm2": consistency_sampler(student, x_T, consistency_times(2, 18), return_to_go=R, guidance_scale=1.0,
-                                   inpaint=inpaint, generator=gen),
+        "heun18": heun_sampler(
+            teacher, x_T, karras_sigmas(18).flip(0), return_to_go=R, guidance_scale=1.0, inpaint=inpaint
+        ),
+        "cm1": consistency_sampler(
+            student, x_T, [80.0], return_to_go=R, guidance_scale=1.0, inpaint=inpaint, generator=gen
+        ),
+        "cm2": consistency_sampler(
+            student, x_T, consistency_times(2, 18), return_to_go=R, guidance_scale=1.0, inpaint=inpaint, generator=gen
+        ),
     }
     ref = endpoints_stats(samples["heun18"], R)
     data = endpoints_stats(td["observation"], R)

@@ -28,8 +28,15 @@ class TestKarrasSigmas:
             expected = (eps ** (1 / rho) + (i - 1) / (n - 1) * (T ** (1 / rho) - eps ** (1 / rho))) ** rho
             assert math.isclose(t[i - 1].item(), expected, rel_tol=1e-12)
 
-    @pytest.mark.parametrize("kwargs", [dict(num_scales=1), dict(num_scales=10, sigma_min=0.0),
-                                        dict(num_scales=10, sigma_min=5.0, sigma_max=1.0), dict(num_scales=10, rho=0.0)])
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            dict(num_scales=1),
+            dict(num_scales=10, sigma_min=0.0),
+            dict(num_scales=10, sigma_min=5.0, sigma_max=1.0),
+            dict(num_scales=10, rho=0.0),
+        ],
+    )
     def test_bad_arguments(self, kwargs):
         with pytest.raises(ValueError):
             karras_sigmas(**kwargs)
@@ -44,14 +51,18 @@ class TestEDMPrecond:
         assert math.isclose(c_out.item(), sigma * SD / math.sqrt(sigma**2 + SD**2), rel_tol=1e-12)
         assert math.isclose(c_in.item(), 1 / math.sqrt(sigma**2 + SD**2), rel_tol=1e-12)
         assert math.isclose(c_noise.item(), math.log(sigma) / 4, rel_tol=1e-12)
-        assert math.isclose(D.loss_weight(torch.tensor(sigma)).item(), (sigma**2 + SD**2) / (sigma * SD) ** 2, rel_tol=1e-5)
+        assert math.isclose(
+            D.loss_weight(torch.tensor(sigma)).item(), (sigma**2 + SD**2) / (sigma * SD) ** 2, rel_tol=1e-5
+        )
 
     def test_forward_is_the_preconditioned_network(self):
         net = small_net()
         D = EDMPrecond(net, sigma_data=SD)
         x, sigma, R = torch.randn(4, 12, 3), torch.tensor([0.1, 1.0, 3.0, 50.0]), torch.rand(4, 1)
         c_skip, c_out, c_in, c_noise = D.get_scalings(sigma)
-        expected = c_skip[:, None, None] * x + c_out[:, None, None] * net(c_in[:, None, None] * x, c_noise, return_to_go=R)
+        expected = c_skip[:, None, None] * x + c_out[:, None, None] * net(
+            c_in[:, None, None] * x, c_noise, return_to_go=R
+        )
         torch.testing.assert_close(D(x, sigma, return_to_go=R), expected)
 
     def test_bad_inputs(self):

@@ -1,5 +1,6 @@
 """The example scripts: subprocess smoke tests with tiny overrides, exact resume, 2-process DDP, Ctrl-C, sweeps,
 bad input. Everything runs on a 3000-step PointMaze U-Maze dataset generated once per session."""
+
 import json
 import os
 import signal
@@ -16,8 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 sys.path.insert(0, str(EXAMPLES))
 
-TINY_NET = ["network.dim=8", "network.dim_mults=[1,2]", "network.inverse_dynamics_hidden=[16]",
-            "replay_buffer.batch_size=8", "replay_buffer.horizon=8", "replay_buffer.history_length=2"]
+TINY_NET = [
+    "network.dim=8",
+    "network.dim_mults=[1,2]",
+    "network.inverse_dynamics_hidden=[16]",
+    "replay_buffer.batch_size=8",
+    "replay_buffer.horizon=8",
+    "replay_buffer.history_length=2",
+]
 COMMON = ["device=cpu", "num_threads=1", "logger.progress=false", "logger.log_every=2"]
 
 
@@ -36,15 +43,23 @@ def data_overrides(datasets):
 
 def run_example(script, overrides, timeout=120, check=True, **kwargs):
     env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(EXAMPLES / script), *overrides], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout, **kwargs)
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / script), *overrides],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **kwargs,
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
 
 
 def compose(name, overrides):
-    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(EXAMPLES / "config"), version_base=None):
         return hydra_compose(config_name=name, overrides=overrides)
@@ -53,16 +68,34 @@ def compose(name, overrides):
 @pytest.fixture(scope="session")
 def teacher_checkpoint(datasets, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("teacher")
-    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={run_dir}",
-                                     "train.steps=6", "train.checkpoint_every=3"])
+    run_example(
+        "train_teacher.py",
+        [
+            *data_overrides(datasets),
+            *TINY_NET,
+            *COMMON,
+            f"run_dir={run_dir}",
+            "train.steps=6",
+            "train.checkpoint_every=3",
+        ],
+    )
     return run_dir / "checkpoint.pt"
 
 
 @pytest.fixture(scope="session")
 def student_checkpoint(teacher_checkpoint, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("distill")
-    run_example("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, f"run_dir={run_dir}",
-                               "train.steps=4", "replay_buffer.batch_size=8", "loss.num_scales=8"])
+    run_example(
+        "distill.py",
+        [
+            f"teacher_checkpoint={teacher_checkpoint}",
+            *COMMON,
+            f"run_dir={run_dir}",
+            "train.steps=4",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+        ],
+    )
     return run_dir / "checkpoint.pt"
 
 
@@ -70,8 +103,19 @@ class TestTrainTeacher:
     def test_smoke_checkpoint_layout_and_logs(self, teacher_checkpoint):
         from torchrl_cplan.checkpoint import load_checkpoint
 
-        ckpt = load_checkpoint(teacher_checkpoint, require=("model", "normalizer", "return_stats", "teacher",
-                                                            "inverse_dynamics", "dataset", "config", "training"))
+        ckpt = load_checkpoint(
+            teacher_checkpoint,
+            require=(
+                "model",
+                "normalizer",
+                "return_stats",
+                "teacher",
+                "inverse_dynamics",
+                "dataset",
+                "config",
+                "training",
+            ),
+        )
         tr = ckpt["training"]
         assert tr["step"] == 6 and tr["stage"] == "teacher"
         assert {"teacher", "inverse_dynamics", "ema", "optimizer", "scheduler", "rng"} <= set(tr)
@@ -105,6 +149,7 @@ class TestDistill:
 
     def test_checkpoint_that_does_not_fit_the_data(self, teacher_checkpoint, tmp_path):
         import distill
+
         from torchrl_cplan.checkpoint import load_checkpoint, save_checkpoint
 
         ckpt = load_checkpoint(teacher_checkpoint)
@@ -122,12 +167,26 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
 
     from torchrl_cplan.checkpoint import load_checkpoint
 
-    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}",
-                                     "train.steps=4", "train.amp=true"])
-    run_example("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, f"run_dir={tmp_path / 'd'}",
-                               "train.steps=4", "replay_buffer.batch_size=8", "loss.num_scales=8", "train.amp=true"])
-    for stage, run, key, loss in (("teacher", "t", "teacher", "loss_edm"), ("distill", "d", "student",
-                                                                             "loss_consistency")):
+    run_example(
+        "train_teacher.py",
+        [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}", "train.steps=4", "train.amp=true"],
+    )
+    run_example(
+        "distill.py",
+        [
+            f"teacher_checkpoint={teacher_checkpoint}",
+            *COMMON,
+            f"run_dir={tmp_path / 'd'}",
+            "train.steps=4",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+            "train.amp=true",
+        ],
+    )
+    for stage, run, key, loss in (
+        ("teacher", "t", "teacher", "loss_edm"),
+        ("distill", "d", "student", "loss_consistency"),
+    ):
         ckpt = load_checkpoint(tmp_path / run / "checkpoint.pt")
         assert ckpt["config"]["train"]["amp"] is True
         assert all(v.dtype == torch.float32 for v in ckpt[key].values() if v.is_floating_point())
@@ -135,19 +194,35 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
         values = [float(r.split(",")[-1]) for r in rows]
         assert len(values) == 2 and all(math.isfinite(v) for v in values), rows
     # the same 4 teacher steps in float32: bf16 changes the loss a little (autocast is really on), not a lot
-    run_example("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 'f'}",
-                                     "train.steps=4"])
-    first = [float((tmp_path / r / "logs/teacher/scalars/train/loss_edm.csv").read_text().split()[0].split(",")[-1])
-             for r in ("t", "f")]
+    run_example(
+        "train_teacher.py",
+        [*data_overrides(datasets), *TINY_NET, *COMMON, f"run_dir={tmp_path / 'f'}", "train.steps=4"],
+    )
+    first = [
+        float((tmp_path / r / "logs/teacher/scalars/train/loss_edm.csv").read_text().split()[0].split(",")[-1])
+        for r in ("t", "f")
+    ]
     assert first[0] != first[1] and first[0] == pytest.approx(first[1], rel=0.05), first
 
 
 class TestEvaluate:
     def test_smoke_both_planners_json_and_plots(self, student_checkpoint, tmp_path):
-        proc = run_example("evaluate.py", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *COMMON,
-                                           "eval.compare=true", "eval.cp_steps=[1,2]", "eval.dd_steps=[2]",
-                                           "eval.episodes=2", "eval.num_envs=2", "eval.max_episode_steps=6",
-                                           "planner=dd", "planner.S_churn=5"])
+        proc = run_example(
+            "evaluate.py",
+            [
+                f"checkpoint={student_checkpoint}",
+                f"run_dir={tmp_path}",
+                *COMMON,
+                "eval.compare=true",
+                "eval.cp_steps=[1,2]",
+                "eval.dd_steps=[2]",
+                "eval.episodes=2",
+                "eval.num_envs=2",
+                "eval.max_episode_steps=6",
+                "planner=dd",
+                "planner.S_churn=5",
+            ],
+        )
         summary = json.loads((tmp_path / "results.json").read_text())
         assert {"command", "date", "machine", "versions"} <= set(summary) and "evaluate.py" in summary["command"]
         assert summary["versions"]["torchrl_cplan"] and summary["machine"]["device"] == "cpu"
@@ -170,9 +245,10 @@ class TestEvaluate:
             evaluate.run(cfg)
 
     def test_eval_env_closes_and_restores_threads(self, teacher_checkpoint):
-        import utils
         from torchrl_cplan import TrajectoryPlanner
         from torchrl_cplan.checkpoint import load_checkpoint
+
+        import utils
 
         planner = TrajectoryPlanner.from_checkpoint(teacher_checkpoint, method="dd", num_steps=2)
         dataset = load_checkpoint(teacher_checkpoint)["dataset"]
@@ -195,12 +271,19 @@ class TestResume:
     def test_20_steps_equal_10_resume_10(self, datasets, tmp_path):
         import train_teacher
 
-        base = [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", "optim.warmup_steps=5",
-                "train.checkpoint_every=1000"]
+        base = [
+            *data_overrides(datasets),
+            *TINY_NET,
+            *COMMON,
+            "logger=none",
+            "optim.warmup_steps=5",
+            "train.checkpoint_every=1000",
+        ]
         train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/a", "train.steps=20"]))
         train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/b", "train.steps=10"]))
-        train_teacher.train(compose("train_teacher", [*base, f"run_dir={tmp_path}/b", "train.steps=20",
-                                                      "checkpoint.resume=true"]))
+        train_teacher.train(
+            compose("train_teacher", [*base, f"run_dir={tmp_path}/b", "train.steps=20", "checkpoint.resume=true"])
+        )
         a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
         b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
         assert a["training"]["step"] == b["training"]["step"] == 20
@@ -214,8 +297,14 @@ class TestResume:
     def test_distill_resume_is_exact(self, teacher_checkpoint, tmp_path):
         import distill
 
-        base = [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, "logger=none", "replay_buffer.batch_size=8",
-                "loss.num_scales=8", "train.checkpoint_every=1000"]
+        base = [
+            f"teacher_checkpoint={teacher_checkpoint}",
+            *COMMON,
+            "logger=none",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+            "train.checkpoint_every=1000",
+        ]
         distill.train(compose("distill", [*base, f"run_dir={tmp_path}/a", "train.steps=6"]))
         distill.train(compose("distill", [*base, f"run_dir={tmp_path}/b", "train.steps=3"]))
         distill.train(compose("distill", [*base, f"run_dir={tmp_path}/b", "train.steps=6", "checkpoint.resume=true"]))
@@ -228,8 +317,9 @@ class TestResume:
     def test_resume_without_checkpoint_fails(self, datasets, tmp_path):
         import train_teacher
 
-        cfg = compose("train_teacher", [*data_overrides(datasets), *COMMON, f"run_dir={tmp_path}",
-                                        "checkpoint.resume=true"])
+        cfg = compose(
+            "train_teacher", [*data_overrides(datasets), *COMMON, f"run_dir={tmp_path}", "checkpoint.resume=true"]
+        )
         with pytest.raises(FileNotFoundError, match="No checkpoint"):
             train_teacher.train(cfg)
 
@@ -242,8 +332,10 @@ class TestBadInput:
     def test_missing_dataset(self, tmp_path):
         import train_teacher
 
-        cfg = compose("train_teacher", [f"env.datasets_root={tmp_path}/empty", f"env.cache_root={tmp_path}/c",
-                                        *COMMON, f"run_dir={tmp_path}/run"])
+        cfg = compose(
+            "train_teacher",
+            [f"env.datasets_root={tmp_path}/empty", f"env.cache_root={tmp_path}/c", *COMMON, f"run_dir={tmp_path}/run"],
+        )
         with pytest.raises(FileNotFoundError, match="cplan data make|not found|No "):
             train_teacher.train(cfg)
         assert not (tmp_path / "run" / "checkpoint.pt").exists()
@@ -252,10 +344,19 @@ class TestBadInput:
 def _torchrun(script, overrides, timeout=180):
     env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
     # --standalone: torchrun picks a free local port (a fixed one can be held by another run's leftovers)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(EXAMPLES / script), *overrides]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        str(EXAMPLES / script),
+        *overrides,
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
         _, stderr = proc.communicate(timeout=timeout)  # a hang at exit (a process group freed late) fails here
     except subprocess.TimeoutExpired:
@@ -272,21 +373,42 @@ def _assert_identical_replicas(run_dir):
 
 
 def test_ddp_two_processes_keep_identical_weights(datasets, tmp_path):
-    _torchrun("train_teacher.py", [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none",
-                                   f"run_dir={tmp_path}", "train.steps=3"])
+    _torchrun(
+        "train_teacher.py",
+        [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", f"run_dir={tmp_path}", "train.steps=3"],
+    )
     _assert_identical_replicas(tmp_path)
 
 
 def test_ddp_distillation_keeps_identical_students(teacher_checkpoint, tmp_path):
-    _torchrun("distill.py", [f"teacher_checkpoint={teacher_checkpoint}", *COMMON, "logger=none", f"run_dir={tmp_path}",
-                             "train.steps=3", "replay_buffer.batch_size=8", "loss.num_scales=8"])
+    _torchrun(
+        "distill.py",
+        [
+            f"teacher_checkpoint={teacher_checkpoint}",
+            *COMMON,
+            "logger=none",
+            f"run_dir={tmp_path}",
+            "train.steps=3",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+        ],
+    )
     _assert_identical_replicas(tmp_path)
 
 
 def test_ctrl_c_leaves_a_whole_checkpoint(datasets, tmp_path):
     env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, str(EXAMPLES / "train_teacher.py"), *data_overrides(datasets), *TINY_NET, *COMMON,
-           "logger=none", f"run_dir={tmp_path}", "train.steps=100000", "train.checkpoint_every=5"]
+    cmd = [
+        sys.executable,
+        str(EXAMPLES / "train_teacher.py"),
+        *data_overrides(datasets),
+        *TINY_NET,
+        *COMMON,
+        "logger=none",
+        f"run_dir={tmp_path}",
+        "train.steps=100000",
+        "train.checkpoint_every=5",
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 60
@@ -321,7 +443,9 @@ def test_sweep_parameters_are_valid_overrides(sweep):
         values = param.get("values", [param.get("value", param.get("min"))])
         grid.append([f"{key}={v}" for v in values])
     for overrides in zip(*[g * max(map(len, grid)) for g in grid]):
-        cfg = compose(name, [*base, *[o for o in overrides if not o.split("=")[0] in ("checkpoint", "teacher_checkpoint")]])
+        cfg = compose(
+            name, [*base, *[o for o in overrides if o.split("=")[0] not in ("checkpoint", "teacher_checkpoint")]]
+        )
         for override in overrides:
             key, value = override.split("=", 1)
             if "." in key:
@@ -333,16 +457,31 @@ def test_sweep_parameters_are_valid_overrides(sweep):
 class TestQuickstart:
     def test_smoke_every_stage_and_the_table(self, tmp_path):
         tiny = {
-            "teacher": ["network.dim=8", "network.dim_mults=[1,2]", "network.inverse_dynamics_hidden=[16]",
-                        "replay_buffer.batch_size=8", "replay_buffer.horizon=8", "replay_buffer.history_length=2",
-                        "train.steps=4", "logger.progress=false"],
+            "teacher": [
+                "network.dim=8",
+                "network.dim_mults=[1,2]",
+                "network.inverse_dynamics_hidden=[16]",
+                "replay_buffer.batch_size=8",
+                "replay_buffer.horizon=8",
+                "replay_buffer.history_length=2",
+                "train.steps=4",
+                "logger.progress=false",
+            ],
             "distill": ["replay_buffer.batch_size=8", "train.steps=3", "loss.num_scales=8", "logger.progress=false"],
-            "evaluate": ["eval.compare=true", "eval.episodes=2", "eval.num_envs=2", "eval.cp_steps=[1,2]",
-                         "eval.dd_steps=[2]", "eval.max_episode_steps=20", "logger.progress=false"],
+            "evaluate": [
+                "eval.compare=true",
+                "eval.episodes=2",
+                "eval.num_envs=2",
+                "eval.cp_steps=[1,2]",
+                "eval.dd_steps=[2]",
+                "eval.max_episode_steps=20",
+                "logger.progress=false",
+            ],
         }
         overrides = [f"run_dir={tmp_path}", "dataset.steps=3000"]
-        overrides += [f"{stage}=[{','.join(repr(o).replace(chr(39), chr(34)) for o in items)}]"
-                      for stage, items in tiny.items()]
+        overrides += [
+            f"{stage}=[{','.join(repr(o).replace(chr(39), chr(34)) for o in items)}]" for stage, items in tiny.items()
+        ]
         proc = run_example("quickstart.py", overrides, timeout=300)
         for row in ("consistency (CP)           1", "consistency (CP)           2", "Decision Diffuser (DD)     2"):
             assert row in proc.stdout
@@ -356,22 +495,57 @@ class TestQuickstart:
 def test_consistency_check_script(teacher_checkpoint, student_checkpoint, tmp_path):
     """benchmarks/consistency_check.py: every curve ends at exactly 0 (f(x, eps) = x, and x_eps is the ODE end)."""
     out = tmp_path / "cc.json"
-    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "consistency_check.py"), "--teacher",
-                    str(teacher_checkpoint), "--students", str(student_checkpoint), "--labels", "tiny student",
-                    "--num-scales", "6", "--batch", "4", "--out", str(out)], check=True, capture_output=True,
-                   timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "consistency_check.py"),
+            "--teacher",
+            str(teacher_checkpoint),
+            "--students",
+            str(student_checkpoint),
+            "--labels",
+            "tiny student",
+            "--num-scales",
+            "6",
+            "--batch",
+            "4",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "times", "independent_plans_mse"} <= set(result)
-    assert set(result["consistency_mse"]) == set(result["next_state_consistency_mse"]) == {
-        "initialisation (teacher denoiser)", "tiny student"}
+    assert (
+        set(result["consistency_mse"])
+        == set(result["next_state_consistency_mse"])
+        == {"initialisation (teacher denoiser)", "tiny student"}
+    )
     for curves in (result["consistency_mse"], result["next_state_consistency_mse"]):
         for errors in curves.values():
             assert len(errors) == 6 and errors[-1] == 0.0 and all(e >= 0 for e in errors)
     assert result["independent_plans_mse"] > 0 and result["independent_plans_next_state_mse"] > 0
     assert out.with_suffix(".png").is_file()
-    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "consistency_check.py"), "--teacher",
-                          str(teacher_checkpoint), "--students", str(student_checkpoint), "--labels", "a", "b",
-                          "--out", str(tmp_path / "bad.json")], capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "consistency_check.py"),
+            "--teacher",
+            str(teacher_checkpoint),
+            "--students",
+            str(student_checkpoint),
+            "--labels",
+            "a",
+            "b",
+            "--out",
+            str(tmp_path / "bad.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode != 0 and "--labels: 2 names for 1 students" in bad.stderr
 
 
@@ -392,14 +566,23 @@ def _own_minari_dataset(root, dataset_id="user/invertedpendulum/random-v0", step
             o.append(obs), a.append(act), r.append(rew), te.append(term), tr.append(trunc or t == 49)
             if term or tr[-1]:
                 break
-        buffers.append(EpisodeBuffer(id=len(buffers), observations=np.asarray(o), actions=np.asarray(a),
-                                     rewards=np.asarray(r), terminations=np.asarray(te), truncations=np.asarray(tr)))
+        buffers.append(
+            EpisodeBuffer(
+                id=len(buffers),
+                observations=np.asarray(o),
+                actions=np.asarray(a),
+                rewards=np.asarray(r),
+                terminations=np.asarray(te),
+                truncations=np.asarray(tr),
+            )
+        )
         total += len(r)
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(root)
     try:
-        minari.create_dataset_from_buffers(dataset_id, buffers, env=env, eval_env=env.spec,
-                                          algorithm_name="uniform random")
+        minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=env, eval_env=env.spec, algorithm_name="uniform random"
+        )
     finally:
         os.environ.pop("MINARI_DATASETS_PATH") if old is None else os.environ.__setitem__("MINARI_DATASETS_PATH", old)
     return dataset_id
@@ -410,13 +593,30 @@ def test_a_task_of_the_users_own(task, references, tmp_path):
     """A new environment needs no package code: a Minari dataset, env overrides (or a yaml), optional references.
     Evaluation writes the returns either way, and normalised scores only where references are known."""
     dataset_id = _own_minari_dataset(tmp_path / "datasets")
-    env = ["env=hopper-medium", "env.name=pendulum", f"env.dataset_id={dataset_id}", f"env.task={task}",
-           "env.gym_id=InvertedPendulum-v5", "env.max_episode_steps=20", f"env.reference_scores={references}",
-           f"env.datasets_root={tmp_path / 'datasets'}", f"env.cache_root={tmp_path / 'cache'}"]
+    env = [
+        "env=hopper-medium",
+        "env.name=pendulum",
+        f"env.dataset_id={dataset_id}",
+        f"env.task={task}",
+        "env.gym_id=InvertedPendulum-v5",
+        "env.max_episode_steps=20",
+        f"env.reference_scores={references}",
+        f"env.datasets_root={tmp_path / 'datasets'}",
+        f"env.cache_root={tmp_path / 'cache'}",
+    ]
     run_example("train_teacher.py", [*env, *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}", "train.steps=3"])
-    proc = run_example("evaluate.py", [f"checkpoint={tmp_path / 't' / 'checkpoint.pt'}", f"run_dir={tmp_path / 'e'}",
-                                       "planner=dd", "planner.num_steps=2", "eval.episodes=2", "eval.num_envs=2",
-                                       *COMMON])
+    proc = run_example(
+        "evaluate.py",
+        [
+            f"checkpoint={tmp_path / 't' / 'checkpoint.pt'}",
+            f"run_dir={tmp_path / 'e'}",
+            "planner=dd",
+            "planner.num_steps=2",
+            "eval.episodes=2",
+            "eval.num_envs=2",
+            *COMMON,
+        ],
+    )
     summary = json.loads((tmp_path / "e" / "results.json").read_text())
     (result,) = summary["results"]
     assert len(result["returns"]) == 2 and result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
@@ -436,13 +636,25 @@ def cheetah_checkpoints(tmp_path_factory):
 
     root, cache = tmp_path_factory.mktemp("cheetah_data"), tmp_path_factory.mktemp("cheetah_cache")
     make_dataset("halfcheetah-random", steps=3000, seed=0, root=str(root))
-    data = ["env=halfcheetah-medium", "env.dataset_id=cplan/halfcheetah/random-v0", f"env.datasets_root={root}",
-            f"env.cache_root={cache}"]
+    data = [
+        "env=halfcheetah-medium",
+        "env.dataset_id=cplan/halfcheetah/random-v0",
+        f"env.datasets_root={root}",
+        f"env.cache_root={cache}",
+    ]
     teacher_dir, student_dir = tmp_path_factory.mktemp("cheetah_teacher"), tmp_path_factory.mktemp("cheetah_student")
     run_example("train_teacher.py", [*data, *TINY_NET, *COMMON, f"run_dir={teacher_dir}", "train.steps=4"])
-    run_example("distill.py", [f"teacher_checkpoint={teacher_dir / 'checkpoint.pt'}", *COMMON,
-                               f"run_dir={student_dir}", "train.steps=2", "replay_buffer.batch_size=8",
-                               "loss.num_scales=8"])
+    run_example(
+        "distill.py",
+        [
+            f"teacher_checkpoint={teacher_dir / 'checkpoint.pt'}",
+            *COMMON,
+            f"run_dir={student_dir}",
+            "train.steps=2",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+        ],
+    )
     return teacher_dir / "checkpoint.pt", student_dir / "checkpoint.pt"
 
 
@@ -452,12 +664,38 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
     PointMaze checkpoint (goal-augmented states) is refused by name."""
     teacher, student = cheetah_checkpoints
     out = tmp_path / "pf.json"
-    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plan_feasibility.py"), "--planners", f"dd:2:{teacher}",
-                    f"cp:1:{student}", "--batch", "8", "--rollout-steps", "3", "--rollout-envs", "2", "--out",
-                    str(out)], check=True, capture_output=True, timeout=300, cwd=ROOT)
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "plan_feasibility.py"),
+            "--planners",
+            f"dd:2:{teacher}",
+            f"cp:1:{student}",
+            "--batch",
+            "8",
+            "--rollout-steps",
+            "3",
+            "--rollout-envs",
+            "2",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     result = json.loads(out.read_text())
-    assert {"command", "date", "machine", "versions", "seeds", "one_step_change_nmse", "inverse_dynamics_nmse",
-            "data_forward_velocity"} <= set(result)
+    assert {
+        "command",
+        "date",
+        "machine",
+        "versions",
+        "seeds",
+        "one_step_change_nmse",
+        "inverse_dynamics_nmse",
+        "data_forward_velocity",
+    } <= set(result)
     assert result["data_action_nmse"] < 1e-8 < result["one_step_change_nmse"]
     assert [(e["planner"], e["steps"]) for e in result["planners"]] == [("dd", 2), ("cp", 1)]
     for e in result["planners"]:
@@ -465,9 +703,20 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
         assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
         assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
     assert out.with_suffix(".png").is_file()
-    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plan_feasibility.py"), "--planners",
-                          f"dd:2:{teacher_checkpoint}", "--out", str(tmp_path / "bad.json")], capture_output=True,
-                         text=True, timeout=300, cwd=ROOT)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "plan_feasibility.py"),
+            "--planners",
+            f"dd:2:{teacher_checkpoint}",
+            "--out",
+            str(tmp_path / "bad.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert bad.returncode != 0 and "its states are goal-augmented" in bad.stderr
     assert not (tmp_path / "bad.json").exists()
     sys.path.insert(0, str(ROOT / "benchmarks"))

@@ -1,4 +1,5 @@
 """Behavior policies, locomotion generation and the atomic Minari writer (tiny step counts, temporary roots)."""
+
 import shutil
 from pathlib import Path
 
@@ -7,13 +8,20 @@ import minari
 import numpy as np
 import pytest
 
-from torchrl_cplan.data.generation import PolicyFileError, load_behavior_policy, make_dataset, resolve_policies_dir
-from torchrl_cplan.data.generation import locomotion
+from torchrl_cplan.data.generation import (
+    PolicyFileError,
+    load_behavior_policy,
+    locomotion,
+    make_dataset,
+    resolve_policies_dir,
+)
 from torchrl_cplan.data.generation.locomotion import rollout_episodes
 
 POLICIES = Path(__file__).resolve().parents[1].parent / "shared" / "behavior_policies"
-needs_policies = pytest.mark.skipif(not (POLICIES / "manifest.json").is_file(),
-                                    reason=f"behavior policies not found at {POLICIES} (../shared/behavior_policies)")
+needs_policies = pytest.mark.skipif(
+    not (POLICIES / "manifest.json").is_file(),
+    reason=f"behavior policies not found at {POLICIES} (../shared/behavior_policies)",
+)
 
 
 @pytest.fixture

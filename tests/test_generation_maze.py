@@ -1,4 +1,5 @@
 """PointMaze waypoint controller, evaluation protocol and continuing-stream datasets."""
+
 from pathlib import Path
 
 import minari

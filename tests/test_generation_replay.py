@@ -1,4 +1,5 @@
 """medium-replay: a tiny real TorchRL SAC run and the transition-to-episode split."""
+
 import minari
 import numpy as np
 import torch
@@ -7,8 +8,9 @@ from tensordict import TensorDict
 from torchrl_cplan.data.generation import make_dataset
 from torchrl_cplan.data.generation.replay import SACReplayConfig, episodes_from_transitions
 
-TINY = SACReplayConfig(hidden=32, batch_size=32, init_random_frames=200, frames_per_batch=100, eval_every=200,
-                       eval_episodes=1)
+TINY = SACReplayConfig(
+    hidden=32, batch_size=32, init_random_frames=200, frames_per_batch=100, eval_every=200, eval_episodes=1
+)
 
 
 def test_split_into_episodes():
@@ -16,11 +18,20 @@ def test_split_into_episodes():
     done = torch.tensor([0, 0, 1, 0, 1, 0, 0], dtype=torch.bool)[:, None]
     terminated = torch.tensor([0, 0, 1, 0, 0, 0, 0], dtype=torch.bool)[:, None]
     obs = torch.arange(n, dtype=torch.float32)[:, None]
-    data = TensorDict({
-        "observation": obs, "action": torch.zeros(n, 1),
-        "next": {"observation": obs + 0.5, "reward": torch.ones(n, 1), "done": done, "terminated": terminated,
-                 "truncated": done & ~terminated},
-    }, [n])
+    data = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.zeros(n, 1),
+            "next": {
+                "observation": obs + 0.5,
+                "reward": torch.ones(n, 1),
+                "done": done,
+                "terminated": terminated,
+                "truncated": done & ~terminated,
+            },
+        },
+        [n],
+    )
     episodes = episodes_from_transitions(data)
     assert [len(e.rewards) for e in episodes] == [3, 2, 2]
     np.testing.assert_array_equal(episodes[0].observations[:, 0], [0, 1, 2, 2.5])

@@ -19,8 +19,11 @@ C, H, D = 2, 6, 3
 
 def windows(batch=8, nested=False):
     td = TensorDict(
-        {"observation": torch.randn(batch, C + H, D), "return_to_go": torch.rand(batch, 1),
-         "mask": torch.ones(batch, C + H, dtype=torch.bool)},
+        {
+            "observation": torch.randn(batch, C + H, D),
+            "return_to_go": torch.rand(batch, 1),
+            "mask": torch.ones(batch, C + H, dtype=torch.bool),
+        },
         [batch],
     )
     if nested:
@@ -78,7 +81,7 @@ class TestEDMLoss:
         assert out["loss_edm"].item() == 0.0
         # The history (C rows and the current state) is written into the noisy input.
         assert torch.equal(oracle.inputs[0][:, : C + 1], x0[:, : C + 1])
-        assert not torch.equal(oracle.inputs[0][:, C + 1:], x0[:, C + 1:])
+        assert not torch.equal(oracle.inputs[0][:, C + 1 :], x0[:, C + 1 :])
         # An error on a planned valid row is counted.
         rows[:, -3] = True
         assert EDMLoss(OracleDenoiser(x0, rows), history_length=C)(td)["loss_edm"].item() > 0
@@ -140,8 +143,14 @@ class TestEDMLoss:
 
 class TestInverseDynamicsLoss:
     def transitions(self, batch=16):
-        return TensorDict({"observation": torch.randn(batch, 4), ("next", "observation"): torch.randn(batch, 4),
-                           "action": torch.rand(batch, 2) * 2 - 1}, [batch])
+        return TensorDict(
+            {
+                "observation": torch.randn(batch, 4),
+                ("next", "observation"): torch.randn(batch, 4),
+                "action": torch.rand(batch, 2) * 2 - 1,
+            },
+            [batch],
+        )
 
     def test_keys_value_and_gradients(self):
         h = InverseDynamics(obs_dim=4, action_dim=2)
@@ -157,7 +166,9 @@ class TestInverseDynamicsLoss:
         loss = InverseDynamicsLoss(InverseDynamics(obs_dim=4, action_dim=2), reduction="none")
         loss.set_keys(observation=("data", "obs"), next_observation=("data", "next_obs"), action=("data", "act"))
         td = self.transitions(6)
-        nested = TensorDict({"data": {"obs": td["observation"], "next_obs": td["next", "observation"], "act": td["action"]}}, [6])
+        nested = TensorDict(
+            {"data": {"obs": td["observation"], "next_obs": td["next", "observation"], "act": td["action"]}}, [6]
+        )
         assert loss(nested)["loss_inverse_dynamics"].shape == (6,)
         with pytest.raises(KeyError, match="act"):
             loss(nested.exclude(("data", "act")))
@@ -227,13 +238,14 @@ class TestGuidedConsistencyDistillationLoss:
         assert len(seen) == 4
         hist = td["observation"][:, : C + 1]
         for x_in in seen:
-            ratio = x_in[: 4, : C + 1] / hist  # c_in(t) * history, same per sample
+            ratio = x_in[:4, : C + 1] / hist  # c_in(t) * history, same per sample
             assert torch.allclose(ratio, ratio[:, :1, :1].expand_as(ratio), rtol=1e-4)
 
     def test_euler_solver_and_reduction_none_and_nested_keys(self):
         teacher, student = teacher_and_student()
-        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, solver="euler",
-                                                 distance="pseudo_huber", reduction="none", num_scales=10)
+        loss = GuidedConsistencyDistillationLoss(
+            student, teacher, history_length=C, solver="euler", distance="pseudo_huber", reduction="none", num_scales=10
+        )
         loss.set_keys(observation=("data", "observation"), return_to_go=("data", "return_to_go"), mask=("data", "mask"))
         out = loss(windows(5, nested=True))
         assert out["loss_consistency"].shape == (5,) and bool((out["loss_consistency"] >= 0).all())
@@ -243,8 +255,9 @@ class TestGuidedConsistencyDistillationLoss:
         td = windows(6)
         out = {}
         for weighting in ("uniform", "inverse_step"):
-            loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10,
-                                                     weighting=weighting, reduction="none")
+            loss = GuidedConsistencyDistillationLoss(
+                student, teacher, history_length=C, num_scales=10, weighting=weighting, reduction="none"
+            )
             torch.manual_seed(3)
             out[weighting] = loss(td)["loss_consistency"]
         torch.manual_seed(3)
@@ -259,7 +272,9 @@ class TestGuidedConsistencyDistillationLoss:
         with pytest.raises(ValueError, match="solver"):
             GuidedConsistencyDistillationLoss(student, teacher, history_length=C, solver="rk4")
         with pytest.raises(ValueError, match="guidance_scale_min"):
-            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, guidance_scale_min=2, guidance_scale_max=1)
+            GuidedConsistencyDistillationLoss(
+                student, teacher, history_length=C, guidance_scale_min=2, guidance_scale_max=1
+            )
         loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C)
         with pytest.raises(KeyError, match="observation"):
             loss(windows().exclude("observation"))
@@ -294,7 +309,9 @@ def test_goal_conditioned_last_row_is_known(make_loss):
     if make_loss == "edm":
         loss = EDMLoss(teacher, history_length=C, goal_conditioned=True)
     else:
-        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, goal_conditioned=True, num_scales=10)
+        loss = GuidedConsistencyDistillationLoss(
+            student, teacher, history_length=C, goal_conditioned=True, num_scales=10
+        )
     td = windows(4)
     loss(td)
     last = td["observation"][:, -1]
@@ -305,4 +322,7 @@ def test_goal_conditioned_last_row_is_known(make_loss):
     rows = torch.zeros(4, C + H, dtype=torch.bool)
     rows[:, : C + 1] = True
     rows[:, -1] = True
-    assert EDMLoss(OracleDenoiser(td["observation"], rows), history_length=C, goal_conditioned=True)(td)["loss_edm"].item() == 0
+    assert (
+        EDMLoss(OracleDenoiser(td["observation"], rows), history_length=C, goal_conditioned=True)(td)["loss_edm"].item()
+        == 0
+    )

@@ -93,14 +93,19 @@ class TestTrajectoryPlanner:
                 assert torch.equal(history[i, t], rollout["observation"][i, t].expand(C + 1, OBS).to(history.dtype))
             t = resets[1] + 1
             assert torch.equal(history[i, t, -1], rollout["observation"][i, t]) and torch.equal(
-                history[i, t, -2], rollout["observation"][i, t - 1])
+                history[i, t, -2], rollout["observation"][i, t - 1]
+            )
         # Worker time limits differ, so the reset steps differ across workers.
         assert len({tuple((steps[i] == 0).nonzero().flatten().tolist()) for i in range(4)}) == 4
 
     def test_collector(self):
         planner = make_planner(seed=0)
-        collector = Collector(lambda: TransformedEnv(hopper(), planner.make_env_transforms()), planner,
-                              frames_per_batch=20, total_frames=40)
+        collector = Collector(
+            lambda: TransformedEnv(hopper(), planner.make_env_transforms()),
+            planner,
+            frames_per_batch=20,
+            total_frames=40,
+        )
         batches = [b for b in collector]
         collector.shutdown()
         assert len(batches) == 2 and batches[0]["action"].shape == (20, ACT)
@@ -167,29 +172,46 @@ class TestTrajectoryPlanner:
         history = torch.randn(2, (C + 1) * OBS)
         a = planner(TensorDict({"observation_history": history}, [2]))["action"]
         planner.set_seed(0)
-        b = planner(TensorDict({"observation_history": history, "target_return": torch.zeros(2, 1),
-                                "guidance_scale": torch.tensor([0.0, 3.0])}, [2]))["action"]
+        b = planner(
+            TensorDict(
+                {
+                    "observation_history": history,
+                    "target_return": torch.zeros(2, 1),
+                    "guidance_scale": torch.tensor([0.0, 3.0]),
+                },
+                [2],
+            )
+        )["action"]
         assert a.shape == b.shape and not torch.equal(a, b)
 
     def test_state_dict_and_checkpoint_round_trip(self, tmp_path):
         cfg, teacher, student, h, normalizer = make_parts(seed=1)
         for p in student.parameters():
             p.data.normal_(0, 0.2)
-        planner = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, seed=5,
-                                                guidance_scale=0.7)
+        planner = TrajectoryPlanner.consistency(
+            student, h, normalizer, history_length=C, horizon=H, seed=5, guidance_scale=0.7
+        )
         history = TensorDict({"observation_history": torch.randn(3, (C + 1) * OBS)}, [3])
         expected = planner(history.clone())["action"]
         # state_dict into a fresh planner
         _, _, student2, h2, _ = make_parts(seed=2)
-        fresh = TrajectoryPlanner.consistency(student2, h2, Normalizer.identity(OBS), history_length=C, horizon=H,
-                                              seed=5, guidance_scale=0.7)
+        fresh = TrajectoryPlanner.consistency(
+            student2, h2, Normalizer.identity(OBS), history_length=C, horizon=H, seed=5, guidance_scale=0.7
+        )
         fresh.load_state_dict(planner.state_dict())
         torch.testing.assert_close(fresh(history.clone())["action"], expected)
         # one checkpoint file, read in a "later process"
-        path = save_checkpoint(tmp_path / "ckpt.pt", {
-            "model": cfg, "student": student.state_dict(), "teacher": teacher.state_dict(),
-            "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict(), "planner": planner.config(),
-        })
+        path = save_checkpoint(
+            tmp_path / "ckpt.pt",
+            {
+                "model": cfg,
+                "student": student.state_dict(),
+                "teacher": teacher.state_dict(),
+                "inverse_dynamics": h.state_dict(),
+                "normalizer": normalizer.state_dict(),
+                "planner": planner.config(),
+            },
+        )
         loaded = TrajectoryPlanner.from_checkpoint(path, "cp", num_steps=2, seed=5)
         torch.testing.assert_close(loaded(history.clone())["action"], expected)
         assert TrajectoryPlanner.from_checkpoint(path, "dd", num_steps=3).network_calls == 5
@@ -198,13 +220,27 @@ class TestTrajectoryPlanner:
         cfg, teacher, student, h, normalizer = make_parts()
         with pytest.raises(FileNotFoundError, match="nope.pt"):
             TrajectoryPlanner.from_checkpoint(tmp_path / "nope.pt")
-        path = save_checkpoint(tmp_path / "t.pt", {"model": cfg, "teacher": teacher.state_dict(),
-                                                   "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict()})
+        path = save_checkpoint(
+            tmp_path / "t.pt",
+            {
+                "model": cfg,
+                "teacher": teacher.state_dict(),
+                "inverse_dynamics": h.state_dict(),
+                "normalizer": normalizer.state_dict(),
+            },
+        )
         with pytest.raises(ValueError, match="student"):
             TrajectoryPlanner.from_checkpoint(path, "cp")
         bad_cfg = dict(cfg, obs_dim=OBS + 1)
-        path = save_checkpoint(tmp_path / "bad.pt", {"model": bad_cfg, "teacher": teacher.state_dict(),
-                                                     "inverse_dynamics": h.state_dict(), "normalizer": normalizer.state_dict()})
+        path = save_checkpoint(
+            tmp_path / "bad.pt",
+            {
+                "model": bad_cfg,
+                "teacher": teacher.state_dict(),
+                "inverse_dynamics": h.state_dict(),
+                "normalizer": normalizer.state_dict(),
+            },
+        )
         with pytest.raises(ValueError, match="teacher"):
             TrajectoryPlanner.from_checkpoint(path, "dd")
         (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
@@ -225,7 +261,10 @@ class TestTrajectoryPlanner:
 
     def test_decision_diffuser_churn(self):
         td = TensorDict({"observation_history": torch.randn(3, C + 1, OBS)}, [3])
-        act = lambda planner: planner(td.clone())["action"]
+
+        def act(planner):
+            return planner(td.clone())["action"]
+
         ode, churned = make_planner("dd", 5, seed=0), make_planner("dd", 5, seed=0, S_churn=10.0)
         assert churned.network_calls == ode.network_calls == 9 and "S_churn=10.0" in repr(churned.sampler)
         a = act(churned)
@@ -258,8 +297,12 @@ class TestTrajectoryPlanner:
         with pytest.raises(ValueError, match="NaN"):
             planner(TensorDict({"observation_history": nan}, [2]))
         with pytest.raises(ValueError, match="target_return"):
-            planner(TensorDict({"observation_history": torch.randn(2, (C + 1) * OBS),
-                                "target_return": torch.full((2, 1), 1.5)}, [2]))
+            planner(
+                TensorDict(
+                    {"observation_history": torch.randn(2, (C + 1) * OBS), "target_return": torch.full((2, 1), 1.5)},
+                    [2],
+                )
+            )
         with pytest.raises(ValueError, match="target_return"):
             make_planner("cp", target_return=-0.1)
 
@@ -298,29 +341,42 @@ class TestTrajectoryPlanner:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             call(planner, -0.5)  # warned once
-            call(TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H,
-                                               guidance_check="off"), 3.0)
-        strict = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H,
-                                               guidance_check="raise")
+            call(
+                TrajectoryPlanner.consistency(
+                    student, h, normalizer, history_length=C, horizon=H, guidance_check="off"
+                ),
+                3.0,
+            )
+        strict = TrajectoryPlanner.consistency(
+            student, h, normalizer, history_length=C, horizon=H, guidance_check="raise"
+        )
         with pytest.raises(ValueError, match="outside"):
             call(strict, 1.5)
         with pytest.raises(ValueError, match="outside"):
-            TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, guidance_scale=2.0,
-                                          guidance_check="raise")
+            TrajectoryPlanner.consistency(
+                student, h, normalizer, history_length=C, horizon=H, guidance_scale=2.0, guidance_check="raise"
+            )
         with pytest.raises(ValueError, match="'guidance_scale' .*is NaN"):
             call(planner, float("nan"))
         with pytest.raises(ValueError, match="guidance_scale .*is NaN"):
             make_planner("dd", guidance_scale=float("nan"))
         # the checkpoint carries the range: its own section, else the distillation config of older files
-        common = {"model": cfg, "student": student.state_dict(), "inverse_dynamics": h.state_dict(),
-                  "normalizer": normalizer.state_dict()}
+        common = {
+            "model": cfg,
+            "student": student.state_dict(),
+            "inverse_dynamics": h.state_dict(),
+            "normalizer": normalizer.state_dict(),
+        }
         path = save_checkpoint(tmp_path / "a.pt", {**common, "guidance_range": [0.0, 2.0]})
         assert TrajectoryPlanner.from_checkpoint(path, "cp").denoiser.guidance_range == (0.0, 2.0)
-        path = save_checkpoint(tmp_path / "b.pt", {**common, "config": {"loss": {"guidance_scale_min": 0.0,
-                                                                                   "guidance_scale_max": 1.0}}})
+        path = save_checkpoint(
+            tmp_path / "b.pt", {**common, "config": {"loss": {"guidance_scale_min": 0.0, "guidance_scale_max": 1.0}}}
+        )
         assert TrajectoryPlanner.from_checkpoint(path, "cp").denoiser.guidance_range == (0.0, 1.0)
-        assert TrajectoryPlanner.from_checkpoint(save_checkpoint(tmp_path / "c.pt", common), "cp").denoiser \
-            .guidance_range is None
+        assert (
+            TrajectoryPlanner.from_checkpoint(save_checkpoint(tmp_path / "c.pt", common), "cp").denoiser.guidance_range
+            is None
+        )
 
     @pytest.mark.parametrize("method, options", [("cp", {}), ("dd", {"S_churn": 40.0})])
     def test_deterministic_exploration_type(self, method, options):
@@ -343,7 +399,7 @@ class TestTrajectoryPlanner:
             known = planner.normalizer.normalize(history["observation_history"].reshape(3, C + 1, OBS))
 
             def inpaint(x):
-                return torch.cat([known, x[:, C + 1:]], dim=1)
+                return torch.cat([known, x[:, C + 1 :]], dim=1)
 
             kw = {"return_to_go": torch.ones(3, 1), "guidance_scale": torch.ones(3)}
             with torch.no_grad():

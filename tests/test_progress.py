@@ -1,4 +1,5 @@
 """torchrl_cplan.progress: bars that refresh rarely when their stream is a log file, as usual on a terminal."""
+
 import io
 import time
 

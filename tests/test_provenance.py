@@ -1,4 +1,5 @@
 """torchrl_cplan.provenance: what results files record, written atomically."""
+
 import json
 import shlex
 import sys

@@ -44,7 +44,9 @@ class TestHeunSampler:
     def test_second_order_convergence(self):
         x_T = torch.full((1, 1, 1), 80.0, dtype=torch.float64)
         exact = 80.0 * SD / math.sqrt(80**2 + SD**2)
-        errors = {n: abs(heun_sampler(gaussian_denoiser, x_T, karras_sigmas(n).flip(0)).item() - exact) for n in (40, 100)}
+        errors = {
+            n: abs(heun_sampler(gaussian_denoiser, x_T, karras_sigmas(n).flip(0)).item() - exact) for n in (40, 100)
+        }
         order = math.log(errors[40] / errors[100]) / math.log(100 / 40)
         assert 1.8 < order < 2.5
 
@@ -72,7 +74,9 @@ class TestHeunSampler:
     def test_inpainting_before_every_call_and_at_the_end(self):
         D = CountingDenoiser(0.9, 0.9)
         history = torch.randn(3, 2, 2)
-        out = heun_sampler(D, 10 * torch.randn(3, 6, 2), [10.0, 3.0, 1.0], inpaint=lambda y: inpaint_history(y, history))
+        out = heun_sampler(
+            D, 10 * torch.randn(3, 6, 2), [10.0, 3.0, 1.0], inpaint=lambda y: inpaint_history(y, history)
+        )
         assert torch.equal(out[:, :2], history)
         assert all(torch.equal(x[:, :2], history) for x in D.inputs)
 
@@ -94,7 +98,9 @@ class TestHeunSampler:
         gen = torch.Generator().manual_seed(1)
         out = heun_sampler(gaussian_denoiser, x_T, sig, S_churn=100.0, generator=gen).flatten()
         ode = heun_sampler(gaussian_denoiser, x_T, sig).flatten()
-        assert abs(out.var().item() / SD**2 - 1) < 0.04  # ~6 standard errors (sqrt(2 / n) = 0.007) of a variance over 40k samples
+        assert (
+            abs(out.var().item() / SD**2 - 1) < 0.04
+        )  # ~6 standard errors (sqrt(2 / n) = 0.007) of a variance over 40k samples
         assert abs(ode.var().item() / SD**2 - 1) < 0.04
         assert torch.corrcoef(torch.stack([out, ode]))[0, 1] < 0.9
 
@@ -133,7 +139,9 @@ class TestConsistencySampler:
             return 0.5 * x + t[:, None, None]
 
         x_T = 80 * torch.randn(2, 4, 3)
-        out = consistency_sampler(f, x_T, times, guidance_scale=0.7, generator=torch.Generator().manual_seed(3), sigma_min=eps)
+        out = consistency_sampler(
+            f, x_T, times, guidance_scale=0.7, generator=torch.Generator().manual_seed(3), sigma_min=eps
+        )
         gen = torch.Generator().manual_seed(3)
         x = 0.5 * x_T + 80.0
         for t in times[1:]:

@@ -1,9 +1,15 @@
 """D4RL-style normalised scores."""
+
 import numpy as np
 import pytest
 
-from torchrl_cplan.data.scores import (D4RL_MAZE2D_REFERENCE_SCORES, REFERENCE_SCORES, normalized_score,
-                                       reference_scores, resolve_task)
+from torchrl_cplan.data.scores import (
+    D4RL_MAZE2D_REFERENCE_SCORES,
+    REFERENCE_SCORES,
+    normalized_score,
+    reference_scores,
+    resolve_task,
+)
 
 
 def test_hand_values():
@@ -11,8 +17,9 @@ def test_hand_values():
     assert normalized_score("halfcheetah", 12135.0) == pytest.approx(100.0)
     # walker2d: 100 * (2297 - 1.629008) / (4592.3 - 1.629008)
     assert normalized_score("walker2d", 2297.0) == pytest.approx(50.0005, abs=1e-3)
-    np.testing.assert_allclose(normalized_score("hopper-medium", np.array([[3234.3], [1607.013848]])),
-                               [[100.0], [50.0]], atol=1e-5)
+    np.testing.assert_allclose(
+        normalized_score("hopper-medium", np.array([[3234.3], [1607.013848]])), [[100.0], [50.0]], atol=1e-5
+    )
 
 
 def test_names_and_ids():

@@ -1,4 +1,5 @@
 """Training helpers: EMA of weights, RNG state capture, warm-up, loggers (wandb offline without a network)."""
+
 import random
 
 import numpy as np

@@ -55,7 +55,9 @@ class TestTemporalUnet:
         student = net.with_guidance()
         assert student.guidance_conditioned and not net.guidance_conditioned
         x, c, R = torch.randn(2, 8, 3), torch.zeros(2), torch.rand(2, 1)
-        torch.testing.assert_close(student(x, c, return_to_go=R, guidance_scale=torch.rand(2) * 5), net(x, c, return_to_go=R))
+        torch.testing.assert_close(
+            student(x, c, return_to_go=R, guidance_scale=torch.rand(2) * 5), net(x, c, return_to_go=R)
+        )
         # The zero-initialised projection still receives gradients, so w can be learned.
         student(x, c, return_to_go=R, guidance_scale=torch.rand(2)).sum().backward()
         assert student.guidance_embedding[-1].weight.grad.abs().sum() > 0

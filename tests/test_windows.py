@@ -97,8 +97,14 @@ class TestWindows:
 
     def test_sampled_batches_follow_the_convention(self, dataset):
         data, episodes = dataset
-        rb = make_window_buffer(data, history_length=C, horizon=H, batch_size=256, normalizer=Normalizer.identity(3),
-                                generator=torch.Generator().manual_seed(1))
+        rb = make_window_buffer(
+            data,
+            history_length=C,
+            horizon=H,
+            batch_size=256,
+            normalizer=Normalizer.identity(3),
+            generator=torch.Generator().manual_seed(1),
+        )
         batch, info = rb.sample(return_info=True)
         assert batch["observation"].shape == (256, C + H, 3) and batch["observation"].dtype == torch.float32
         assert batch["mask"].shape == (256, C + H) and batch["mask"].dtype == torch.bool
@@ -142,8 +148,9 @@ class TestWindows:
         data, _ = dataset
 
         def draw(seed):
-            rb = make_window_buffer(data, history_length=C, horizon=H, batch_size=64,
-                                    generator=torch.Generator().manual_seed(seed))
+            rb = make_window_buffer(
+                data, history_length=C, horizon=H, batch_size=64, generator=torch.Generator().manual_seed(seed)
+            )
             return [rb.sample() for _ in range(3)]
 
         first, again, other = draw(0), draw(0), draw(1)
@@ -160,8 +167,14 @@ class TestWindows:
             make_window_buffer(data, normalizer=Normalizer.identity(5))
 
     def test_dict_observation_current_keys(self, maze):
-        rb = make_window_buffer(maze, history_length=C, horizon=H, batch_size=32,
-                                current_keys=("desired_goal",), generator=torch.Generator().manual_seed(0))
+        rb = make_window_buffer(
+            maze,
+            history_length=C,
+            horizon=H,
+            batch_size=32,
+            current_keys=("desired_goal",),
+            generator=torch.Generator().manual_seed(0),
+        )
         batch, info = rb.sample(return_info=True)
         assert batch["observation"].shape == (32, C + H, 4)
         assert torch.equal(batch["desired_goal"], maze.steps["desired_goal"][info["index"][:, C]])

@@ -3,6 +3,7 @@
 The pure tensor core (networks, preconditioning, samplers) lives in :mod:`torchrl_cplan.modules`, the TorchRL
 loss modules in :mod:`torchrl_cplan.objectives`, the offline data in :mod:`torchrl_cplan.data`.
 """
+
 from torchrl_cplan.modules import (
     ConsistencyPrecond,
     EDMPrecond,

@@ -2,6 +2,7 @@
 
 A reader, or a crash half-way, never sees half a file, and a failed write leaves the previous file as it was.
 """
+
 from __future__ import annotations
 
 import os

@@ -3,6 +3,7 @@
 Every check raises an error that names the tensor or key and the shapes expected and found, so that nothing
 broadcasts silently.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -17,7 +18,7 @@ def check_trailing_shape(name: str, tensor: torch.Tensor, expected: Sequence[int
     expected = tuple(expected)
     found = tuple(tensor.shape)
     ok = len(found) >= len(expected) and all(
-        e is None or e == f for e, f in zip(expected, found[len(found) - len(expected):])
+        e is None or e == f for e, f in zip(expected, found[len(found) - len(expected) :])
     )
     if not ok:
         pretty = ", ".join("*" if e is None else str(e) for e in expected)
@@ -37,7 +38,9 @@ def check_positive(name: str, tensor: torch.Tensor) -> None:
     if torch.compiler.is_compiling():
         return
     if not bool((torch.isfinite(tensor) & (tensor > 0)).all()):
-        raise ValueError(f"{name} must be finite and strictly positive, found {tensor.detach().flatten()[:8].tolist()}.")
+        raise ValueError(
+            f"{name} must be finite and strictly positive, found {tensor.detach().flatten()[:8].tolist()}."
+        )
 
 
 def get_entry(tensordict: TensorDictBase, key: NestedKey, hint: str = "") -> torch.Tensor:

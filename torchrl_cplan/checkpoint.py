@@ -16,6 +16,7 @@ Layout of the dictionary written by :func:`save_checkpoint` (``format = "torchrl
 
 Writes are atomic: a temporary file in the same folder, flushed, then renamed over the target.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -70,7 +71,10 @@ def model_config(
 def _unet(cfg: dict, guidance_conditioned: bool) -> TemporalUnet:
     u = cfg["unet"]
     return TemporalUnet(
-        obs_dim=cfg["obs_dim"], dim=u["dim"], dim_mults=tuple(u["dim_mults"]), kernel_size=u["kernel_size"],
+        obs_dim=cfg["obs_dim"],
+        dim=u["dim"],
+        dim_mults=tuple(u["dim_mults"]),
+        kernel_size=u["kernel_size"],
         guidance_conditioned=guidance_conditioned,
     )
 
@@ -89,8 +93,11 @@ def build_inverse_dynamics(cfg: dict) -> InverseDynamics:
     """A fresh :class:`InverseDynamics` from a ``model`` config."""
     h = cfg["inverse_dynamics"]
     return InverseDynamics(
-        cfg["obs_dim"], cfg["action_dim"], hidden_sizes=h["hidden_sizes"],
-        action_low=torch.tensor(h["action_low"]), action_high=torch.tensor(h["action_high"]),
+        cfg["obs_dim"],
+        cfg["action_dim"],
+        hidden_sizes=h["hidden_sizes"],
+        action_low=torch.tensor(h["action_low"]),
+        action_high=torch.tensor(h["action_high"]),
     )
 
 
@@ -159,8 +166,10 @@ def load_checkpoint(
         raise ValueError(f"Checkpoint {str(path)!r} lacks the section(s) {missing}; found {sorted(payload)}.")
     for key, expected in (payload.get("digests") or {}).items():  # files written before digests have none
         if tensor_digest(payload.get(key)) != expected:
-            raise ValueError(f"Checkpoint {str(path)!r} is corrupt: the tensors of its {key!r} section do not match "
-                             f"the digest written with them (the file changed after it was saved).")
+            raise ValueError(
+                f"Checkpoint {str(path)!r} is corrupt: the tensors of its {key!r} section do not match "
+                f"the digest written with them (the file changed after it was saved)."
+            )
     return payload
 
 
@@ -169,7 +178,8 @@ def load_state(module: torch.nn.Module, state_dict: dict, name: str, path: str |
     own = module.state_dict()
     problems = [
         f"{k}: checkpoint {list(v.shape)} vs network {list(own[k].shape)}"
-        for k, v in state_dict.items() if k in own and hasattr(v, "shape") and v.shape != own[k].shape
+        for k, v in state_dict.items()
+        if k in own and hasattr(v, "shape") and v.shape != own[k].shape
     ]
     missing = sorted(set(own) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(own))

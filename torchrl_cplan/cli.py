@@ -9,6 +9,7 @@ Examples:
     cplan data make pointmaze-umaze --steps 20000 --seed 1 --root /tmp/datasets --overwrite
     cplan data references --maze umaze --episodes 50
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,10 @@ import time
 
 __all__ = ["GROUPS", "build_parser", "main"]
 
-_DATA_NOTE = ("Datasets are D4RL-style, generated locally on Gymnasium v5 MuJoCo and Gymnasium-Robotics PointMaze; "
-              "they are not the D4RL files and their scores are not published D4RL numbers.")
+_DATA_NOTE = (
+    "Datasets are D4RL-style, generated locally on Gymnasium v5 MuJoCo and Gymnasium-Robotics PointMaze; "
+    "they are not the D4RL files and their scores are not published D4RL numbers."
+)
 
 
 def _cmd_data_list(args: argparse.Namespace) -> int:
@@ -37,8 +40,15 @@ def _cmd_data_make(args: argparse.Namespace) -> int:
 
     recipe = get_recipe(args.name)
     start = time.perf_counter()
-    dataset_id = make_dataset(recipe.name, steps=args.steps, seed=args.seed, policies_dir=args.policies,
-                              root=args.root, overwrite=args.overwrite, progress=not args.quiet)
+    dataset_id = make_dataset(
+        recipe.name,
+        steps=args.steps,
+        seed=args.seed,
+        policies_dir=args.policies,
+        root=args.root,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     elapsed = time.perf_counter() - start
     print(f"wrote {dataset_id} in {elapsed:.1f} s. {_DATA_NOTE}")
     return 0
@@ -59,41 +69,66 @@ def _cmd_data_references(args: argparse.Namespace) -> int:
 
 
 def _add_data(subparsers) -> None:
-    data = subparsers.add_parser("data", help="generate and list the local offline datasets",
-                                 description=f"Offline datasets. {_DATA_NOTE}")
+    data = subparsers.add_parser(
+        "data", help="generate and list the local offline datasets", description=f"Offline datasets. {_DATA_NOTE}"
+    )
     sub = data.add_subparsers(dest="data_command", required=True, metavar="{list,make,references}")
-    root_help = ("Minari datasets root (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets); load the result "
-                 "with MINARI_DATASETS_PATH set to it")
+    root_help = (
+        "Minari datasets root (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets); load the result "
+        "with MINARI_DATASETS_PATH set to it"
+    )
 
-    p_list = sub.add_parser("list", help="known recipes, their dataset ids, default sizes and which are present",
-                            description="List the known dataset recipes: name, local Minari id, default number of "
-                                        "steps (paper Table 4), and whether it is present under the datasets root.")
+    p_list = sub.add_parser(
+        "list",
+        help="known recipes, their dataset ids, default sizes and which are present",
+        description="List the known dataset recipes: name, local Minari id, default number of "
+        "steps (paper Table 4), and whether it is present under the datasets root.",
+    )
     p_list.add_argument("--root", default=None, help=root_help)
     p_list.set_defaults(func=_cmd_data_list)
 
-    p_make = sub.add_parser("make", help="generate one dataset and save it atomically",
-                            description="Generate one dataset (deterministic given --seed) and rename it into place "
-                                        "only when complete; an interrupted run leaves nothing behind. "
-                                        f"{_DATA_NOTE}")
-    p_make.add_argument("name", help="recipe name, e.g. hopper-medium-expert, walker2d-medium-replay, pointmaze-umaze "
-                                     "(see `cplan data list`), or its dataset id cplan/<task>/<kind>-v0")
-    p_make.add_argument("--policies", default=None,
-                        help="behavior-policy directory holding manifest.json and the .npz actors "
-                             "(default: $TORCHRL_CPLAN_POLICIES); each file's sha256 is checked")
-    p_make.add_argument("--steps", type=int, default=None,
-                        help="number of transitions (default: the recipe's size; for medium-replay the frame budget "
-                             "of the SAC run, which stops earlier once it reaches medium level)")
+    p_make = sub.add_parser(
+        "make",
+        help="generate one dataset and save it atomically",
+        description="Generate one dataset (deterministic given --seed) and rename it into place "
+        "only when complete; an interrupted run leaves nothing behind. "
+        f"{_DATA_NOTE}",
+    )
+    p_make.add_argument(
+        "name",
+        help="recipe name, e.g. hopper-medium-expert, walker2d-medium-replay, pointmaze-umaze "
+        "(see `cplan data list`), or its dataset id cplan/<task>/<kind>-v0",
+    )
+    p_make.add_argument(
+        "--policies",
+        default=None,
+        help="behavior-policy directory holding manifest.json and the .npz actors "
+        "(default: $TORCHRL_CPLAN_POLICIES); each file's sha256 is checked",
+    )
+    p_make.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="number of transitions (default: the recipe's size; for medium-replay the frame budget "
+        "of the SAC run, which stops earlier once it reaches medium level)",
+    )
     p_make.add_argument("--seed", type=int, default=0, help="generation seed (default 0)")
     p_make.add_argument("--root", default=None, help=root_help)
-    p_make.add_argument("--overwrite", action="store_true",
-                        help="replace an existing dataset of the same id (atomically, only once the new one is done)")
+    p_make.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing dataset of the same id (atomically, only once the new one is done)",
+    )
     p_make.add_argument("--quiet", action="store_true", help="no progress bar")
     p_make.set_defaults(func=_cmd_data_make)
 
-    p_ref = sub.add_parser("references", help="measure the PointMaze reference returns (random and controller)",
-                           description="Mean return of uniform random actions and of the noiseless waypoint "
-                                       "controller under the PointMaze evaluation protocol (continuing_task=True, "
-                                       "reset_target=False, sparse reward, 300/600/800-step episodes).")
+    p_ref = sub.add_parser(
+        "references",
+        help="measure the PointMaze reference returns (random and controller)",
+        description="Mean return of uniform random actions and of the noiseless waypoint "
+        "controller under the PointMaze evaluation protocol (continuing_task=True, "
+        "reset_target=False, sparse reward, 300/600/800-step episodes).",
+    )
     p_ref.add_argument("--maze", default="all", choices=["all", "umaze", "medium", "large"], help="which maze")
     p_ref.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50)")
     p_ref.add_argument("--seed", type=int, default=0, help="first reset seed (default 0)")

@@ -4,6 +4,7 @@ On a terminal, :func:`progress_bar` is a plain ``tqdm`` bar. When its stream is 
 file), tqdm would write a line at every refresh (a 200 KB log for one quickstart); there the bar refreshes at most
 every ``log_interval`` seconds (default 60, ``$TORCHRL_CPLAN_PROGRESS_INTERVAL``), and always on close.
 """
+
 from __future__ import annotations
 
 import os

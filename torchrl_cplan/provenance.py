@@ -3,6 +3,7 @@
 Shared by ``examples/evaluate.py`` and the ``benchmarks/`` scripts, so that every results file can be traced back to
 the command that wrote it. Files are written atomically (a temporary file in the same folder, then a rename).
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,13 @@ def versions() -> dict:
 
     import torchrl_cplan
 
-    return {"python": sys.version.split()[0], "torch": torch.__version__, "torchrl": torchrl.__version__,
-            "tensordict": tensordict.__version__, "torchrl_cplan": torchrl_cplan.__version__}
+    return {
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "torchrl_cplan": torchrl_cplan.__version__,
+    }
 
 
 def results_header(device: str | torch.device = "cpu", **extra: Any) -> dict:

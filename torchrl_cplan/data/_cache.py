@@ -6,6 +6,7 @@ An entry is built in a hidden temporary sibling folder and renamed into place on
 conversion leaves nothing that a later run would trust; an entry whose source fingerprint or format version differs
 from the current one is rebuilt (the old entry is replaced only after the new one is complete).
 """
+
 from __future__ import annotations
 
 import hashlib

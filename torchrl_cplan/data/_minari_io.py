@@ -2,6 +2,7 @@
 
 Every error names the dataset, the file and, where it applies, the key; nothing is written here.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -80,7 +81,9 @@ def locate_minari_dataset(dataset_id: str, download: bool = False) -> Path:
     try:
         minari.download_dataset(dataset_id)
     except Exception as err:  # minari raises several types for an unknown remote id
-        raise FileNotFoundError(f"Downloading {dataset_id!r} failed: {err}. " + _not_found_message(dataset_id, data_path)) from err
+        raise FileNotFoundError(
+            f"Downloading {dataset_id!r} failed: {err}. " + _not_found_message(dataset_id, data_path)
+        ) from err
     return data_path
 
 
@@ -215,11 +218,14 @@ def read_minari_steps(data_path: Path, expected_obs_dim: int | None = None) -> t
         fields = {"rewards": ep["rewards"], "terminations": ep["terminations"], "truncations": ep["truncations"]}
         for key, value in fields.items():
             if np.shape(value) != (length,):
-                raise ValueError(f"{where}/{key}: expected shape ({length},) to match actions, found {np.shape(value)}.")
+                raise ValueError(
+                    f"{where}/{key}: expected shape ({length},) to match actions, found {np.shape(value)}."
+                )
         for key, value in obs.items():
             if value.shape[0] != length + 1:
                 raise ValueError(
-                    f"{where}/observations/{key}: expected {length + 1} rows (one more than actions), found {value.shape[0]}."
+                    f"{where}/observations/{key}: expected {length + 1} rows (one more than actions), "
+                    f"found {value.shape[0]}."
                 )
         if obs_keys is None:
             obs_keys = sorted(obs)
@@ -233,13 +239,18 @@ def read_minari_steps(data_path: Path, expected_obs_dim: int | None = None) -> t
         if length == 0:
             warnings.warn(f"{where}: empty episode skipped.", stacklevel=2)
             continue
-        for key, value in [*((f"observations/{k}", v) for k, v in obs.items()), ("actions", action),
-                           ("rewards", ep["rewards"])]:
+        for key, value in [
+            *((f"observations/{k}", v) for k, v in obs.items()),
+            ("actions", action),
+            ("rewards", ep["rewards"]),
+        ]:
             finite = np.isfinite(np.asarray(value, dtype=np.float64))
             if not finite.all():
                 row = int(np.argwhere(~finite)[0][0])
-                raise ValueError(f"{where}/{key}: {int((~finite).sum())} non-finite value(s) (NaN or inf), the "
-                                 f"first at step {row}; clean or drop this episode.")
+                raise ValueError(
+                    f"{where}/{key}: {int((~finite).sum())} non-finite value(s) (NaN or inf), the "
+                    f"first at step {row}; clean or drop this episode."
+                )
         for key, value in obs.items():
             chunks.setdefault(key, []).append(value[:-1])
             chunks.setdefault("next_" + key, []).append(value[1:])

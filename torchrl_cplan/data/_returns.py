@@ -1,4 +1,5 @@
 """Private: discounted returns-to-go over flat episodes, vectorised (no loop over steps), and their scale."""
+
 from __future__ import annotations
 
 import torch

@@ -1,6 +1,7 @@
 """Private: small synthetic Minari datasets (random values, chosen episode lengths and end flags) for tests and
 benchmarks. They go through ``minari.create_dataset_from_buffers``, so they are real Minari datasets on disk.
 """
+
 from __future__ import annotations
 
 import warnings

@@ -26,6 +26,7 @@ key                                shape           dtype    meaning
 Episode table (``E`` episodes): ``episode`` (id), ``start`` (first step row), ``length`` (``T``), ``terminated``,
 ``truncated`` (flags of the last step), all ``[E]``.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -131,7 +132,9 @@ class OfflineDataset:
         return make_transition_buffer(self, **kwargs)
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], dataset_id: str, metadata: dict | None = None) -> "OfflineDataset":
+    def from_arrays(
+        cls, arrays: dict[str, np.ndarray], dataset_id: str, metadata: dict | None = None
+    ) -> "OfflineDataset":
         """Builds a dataset (in memory) from the flat arrays of ``_minari_io.read_minari_steps``."""
         t = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
         n = t["action"].shape[0]

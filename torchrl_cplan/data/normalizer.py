@@ -4,6 +4,7 @@ The same module normalises the training windows (:mod:`torchrl_cplan.data.window
 planner sees in the environment, and it is saved inside every checkpoint: ``state_dict()`` carries ``loc``,
 ``scale`` and the fitting method, and :meth:`Normalizer.from_state_dict` rebuilds it.
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -118,9 +119,7 @@ class Normalizer(nn.Module):
 
     def _check(self, x: Tensor) -> None:
         if x.ndim == 0 or x.shape[-1] != self.dim:
-            raise ValueError(
-                f"Normalizer expects data of shape [*B, {self.dim}]; found shape {tuple(x.shape)}."
-            )
+            raise ValueError(f"Normalizer expects data of shape [*B, {self.dim}]; found shape {tuple(x.shape)}.")
 
     def normalize(self, x: Tensor) -> Tensor:
         """Returns ``(x - loc) / scale`` for ``x`` of shape ``[*B, D]``."""

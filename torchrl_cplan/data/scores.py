@@ -12,12 +12,20 @@ PointMaze, not the D4RL files; a normalised score here is therefore not a publis
   ``maze2d-large-v1`` 6.7 / 273.99) are kept in :data:`D4RL_MAZE2D_REFERENCE_SCORES` as documentation only: they were
   measured on D4RL's own maze2d environments (other success radius, observation layout) and are not used.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["D4RL_MAZE2D_REFERENCE_SCORES", "REFERENCE_SCORES", "find_reference_scores", "normalized_score",
-           "reference_scores", "reference_source", "resolve_task"]
+__all__ = [
+    "D4RL_MAZE2D_REFERENCE_SCORES",
+    "REFERENCE_SCORES",
+    "find_reference_scores",
+    "normalized_score",
+    "reference_scores",
+    "reference_source",
+    "resolve_task",
+]
 
 REFERENCE_SCORES: dict[str, tuple[float, float]] = {
     "hopper": (-20.272305, 3234.3),
@@ -103,8 +111,10 @@ def reference_source(task: str) -> str:
     """Where the references of a task come from, in words."""
     key = resolve_task(task)
     if key.startswith("pointmaze"):
-        return ("measured here: uniform random actions (min) and the noiseless waypoint controller (max), "
-                "50 episodes, continuing_task=True, reset_target=False, sparse reward")
+        return (
+            "measured here: uniform random actions (min) and the noiseless waypoint controller (max), "
+            "50 episodes, continuing_task=True, reset_target=False, sparse reward"
+        )
     return "D4RL (Fu et al. 2020) reference returns"
 
 

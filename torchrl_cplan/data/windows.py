@@ -29,6 +29,7 @@ Sampling is index arithmetic: ``rows = clamp(k + arange(-C, H), first, last)`` g
 (no Python loop per sample); rows past ``T - 1`` read ``("next", "observation")`` of the last step, which is ``s_T``.
 Seeded sampling: pass ``generator=torch.Generator().manual_seed(...)``.
 """
+
 from __future__ import annotations
 
 from typing import Sequence

@@ -4,6 +4,7 @@ Both wrap a raw network ``F(x_in, c_noise, return_to_go=..., drop_mask=..., guid
 :class:`~torchrl_cplan.modules.TemporalUnet` and turn it into a denoiser ``D(x, sigma, ...) -> x0`` over state
 sequences ``x: [*B, L, obs_dim]``.
 """
+
 from __future__ import annotations
 
 import copy
@@ -93,7 +94,6 @@ class EDMPrecond(_Preconditioned):
         torch.Size([4, 40, 3])
     """
 
-
     def get_scalings(self, sigma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns ``(c_skip, c_out, c_in, c_noise)`` for noise levels ``sigma`` of any shape."""
         sd = self.sigma_data
@@ -150,9 +150,14 @@ class ConsistencyPrecond(_Preconditioned):
         True
     """
 
-
-    def __init__(self, model: nn.Module, sigma_data: float = 0.5, sigma_min: float = 0.002, sigma_max: float = 80.0,
-                 guidance_range: tuple[float, float] | None = None):
+    def __init__(
+        self,
+        model: nn.Module,
+        sigma_data: float = 0.5,
+        sigma_min: float = 0.002,
+        sigma_max: float = 80.0,
+        guidance_range: tuple[float, float] | None = None,
+    ):
         super().__init__(model, sigma_data, sigma_min, sigma_max)
         if guidance_range is not None:
             lo, hi = (float(w) for w in guidance_range)

@@ -1,4 +1,5 @@
 """Conditioning embeddings: noise level, normalised return (with the null condition) and guidance scale."""
+
 from __future__ import annotations
 
 import math
@@ -78,9 +79,7 @@ class ReturnEmbedding(nn.Module):
             return self.mlp[-1].bias.new_zeros(*batch_shape, self.dim)
         check_trailing_shape("return_to_go", return_to_go, (1,))
         if return_to_go.shape[:-1] != tuple(batch_shape):
-            raise ValueError(
-                f"return_to_go must have shape {[*batch_shape, 1]}, found {list(return_to_go.shape)}."
-            )
+            raise ValueError(f"return_to_go must have shape {[*batch_shape, 1]}, found {list(return_to_go.shape)}.")
         c = self.mlp(return_to_go)
         if drop_mask is not None:
             if drop_mask.shape != tuple(batch_shape):

@@ -1,4 +1,5 @@
 """The inverse dynamics model ``a_k = h(s_k, s_{k+1})`` of the paper's eq. 3 (Decision Diffuser's design)."""
+
 from __future__ import annotations
 
 from typing import Sequence

@@ -17,6 +17,7 @@ every network call and after the last step; optionally (maze tasks) the goal is 
 (Diffuser's maze2d conditioning). The action is ``h(s_k, s_{k+1})`` with ``s_k`` the OBSERVED current state and
 ``s_{k+1}`` the planned next state.
 """
+
 from __future__ import annotations
 
 import copy
@@ -112,7 +113,9 @@ class TrajectoryPlanner(TensorDictModuleBase):
             raise ValueError(f"Need horizon >= 2 and history_length >= 0, found {horizon} and {history_length}.")
         obs_dim = getattr(denoiser, "obs_dim", None)
         if obs_dim is None or obs_dim != inverse_dynamics.obs_dim:
-            raise ValueError(f"denoiser obs_dim {obs_dim} and inverse dynamics obs_dim {inverse_dynamics.obs_dim} differ.")
+            raise ValueError(
+                f"denoiser obs_dim {obs_dim} and inverse dynamics obs_dim {inverse_dynamics.obs_dim} differ."
+            )
         self._check_target_return(torch.as_tensor(float(target_return)), "target_return")
         self.denoiser = denoiser
         self.sampler = sampler
@@ -202,7 +205,9 @@ class TrajectoryPlanner(TensorDictModuleBase):
         from torchrl_cplan.data.normalizer import Normalizer
 
         if method not in ("cp", "dd"):
-            raise ValueError(f"method must be 'cp' (consistency planner) or 'dd' (Decision Diffuser), found {method!r}.")
+            raise ValueError(
+                f"method must be 'cp' (consistency planner) or 'dd' (Decision Diffuser), found {method!r}."
+            )
         network = "student" if method == "cp" else "teacher"
         ckpt = load_checkpoint(path, require=("model", "normalizer", "inverse_dynamics", network))
         cfg = ckpt["model"]
@@ -238,8 +243,13 @@ class TrajectoryPlanner(TensorDictModuleBase):
 
         return Compose(
             StepCounter(step_count_key=self.step_count_key),
-            CatFrames(N=self.history_length + 1, dim=-1, in_keys=[self.observation_key], out_keys=[self.history_key],
-                      padding="same"),
+            CatFrames(
+                N=self.history_length + 1,
+                dim=-1,
+                in_keys=[self.observation_key],
+                out_keys=[self.history_key],
+                padding="same",
+            ),
             InitTracker(),
         )
 
@@ -298,8 +308,10 @@ class TrajectoryPlanner(TensorDictModuleBase):
         lo, hi = w_range
         if bool(((value >= lo) & (value <= hi)).all()):
             return
-        message = (f"{name} {value.flatten()[:8].tolist()} lies outside [{lo}, {hi}], the range the student was "
-                   f"distilled for: its plans there are extrapolation (guidance_check='off' silences this).")
+        message = (
+            f"{name} {value.flatten()[:8].tolist()} lies outside [{lo}, {hi}], the range the student was "
+            f"distilled for: its plans there are extrapolation (guidance_check='off' silences this)."
+        )
         if self.guidance_check == "raise":
             raise ValueError(message)
         if not self._warned_guidance:
@@ -312,7 +324,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
             raise ValueError(f"{name} must lie in [0, 1] (a normalised return), found {value.flatten()[:8].tolist()}.")
 
     def _read_history(self, tensordict: TensorDictBase) -> torch.Tensor:
-        hint = ("Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms()).")
+        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
         history = get_entry(tensordict, self.history_key, hint=hint)
         rows, dim = self.history_length + 1, self.obs_dim
         if history.shape[-1] == rows * dim:
@@ -320,7 +332,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         elif history.ndim < 2 or tuple(history.shape[-2:]) != (rows, dim):
             raise ValueError(
                 f"{self.history_key!r} must have shape [*B, {rows * dim}] or [*B, {rows}, {dim}] (C + 1 = {rows} "
-                f"observations of size {dim}), found {list(history.shape)}: check the observation size and CatFrames' N."
+                f"observations of size {dim}), found {list(history.shape)}: check the observation size and "
+                f"CatFrames' N."
             )
         check_finite(f"{self.history_key!r}", history)
         return history.to(self.device, torch.float32)
@@ -340,8 +353,10 @@ class TrajectoryPlanner(TensorDictModuleBase):
         """``step_count`` as ``[B]`` int64: integral floats are cast, anything else raises naming the key."""
         name = f"{self.step_count_key!r}"
         if step_count.numel() != batch or (step_count.ndim and step_count.shape[-1] not in (1, batch)):
-            raise ValueError(f"{name} must have shape [*B, 1] with one count per environment ({batch} in all), "
-                             f"found {list(step_count.shape)}.")
+            raise ValueError(
+                f"{name} must have shape [*B, 1] with one count per environment ({batch} in all), "
+                f"found {list(step_count.shape)}."
+            )
         step_count = step_count.reshape(-1)
         if step_count.is_floating_point():
             if not bool((torch.isfinite(step_count) & (step_count == step_count.round())).all()):
@@ -391,13 +406,21 @@ class TrajectoryPlanner(TensorDictModuleBase):
         # ExplorationType.DETERMINISTIC (TorchRL's DiffusionActor convention): a zero latent and no noise injected.
         deterministic = interaction_type() == InteractionType.DETERMINISTIC
         shape = (batch, length, self.obs_dim)
-        noise = (torch.zeros(shape, device=self.device) if deterministic
-                 else torch.randn(shape, generator=generator, device=self.device))
+        noise = (
+            torch.zeros(shape, device=self.device)
+            if deterministic
+            else torch.randn(shape, generator=generator, device=self.device)
+        )
         denoiser = self._compiled if self._compiled is not None else self.denoiser
         with torch.no_grad():
             plan = self.sampler(
-                denoiser, noise, return_to_go=target_return[:, None], guidance_scale=guidance_scale,
-                inpaint=inpaint, generator=generator, **({"deterministic": True} if deterministic else {}),
+                denoiser,
+                noise,
+                return_to_go=target_return[:, None],
+                guidance_scale=guidance_scale,
+                inpaint=inpaint,
+                generator=generator,
+                **({"deterministic": True} if deterministic else {}),
             )
             action = self._actions(known[:, -1], plan)
         if not bool(torch.isfinite(action).all()):
@@ -405,7 +428,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
         action = self._clamp(action)
         tensordict.set(self.action_key, action.reshape(*batch_shape, *action.shape[1:]))
         if self.return_plan:
-            plan_env = self.normalizer.unnormalize(plan[:, self.history_length:])
+            plan_env = self.normalizer.unnormalize(plan[:, self.history_length :])
             tensordict.set(self.plan_key, plan_env.reshape(*batch_shape, self.horizon, self.obs_dim))
         return tensordict
 
@@ -415,7 +438,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         dims = self.goal_dims if self.goal_dims is not None else list(range(goal.shape[-1]))
         if len(dims) != goal.shape[-1] or max(dims) >= self.obs_dim:
             raise ValueError(
-                f"{self.goal_key!r} of size {goal.shape[-1]} does not match goal_dims {dims} of a {self.obs_dim}-d state."
+                f"{self.goal_key!r} of size {goal.shape[-1]} does not match goal_dims {dims} of a "
+                f"{self.obs_dim}-d state."
             )
         row = torch.zeros(batch, self.obs_dim, device=self.device)
         row[:, dims] = goal
@@ -427,8 +451,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         C = self.history_length
         if n == 1:
             return self.inverse_dynamics(current, plan[:, C + 1])
-        states = torch.cat([current[:, None], plan[:, C + 1: C + n]], dim=1)
-        return self.inverse_dynamics(states, plan[:, C + 1: C + n + 1])
+        states = torch.cat([current[:, None], plan[:, C + 1 : C + n]], dim=1)
+        return self.inverse_dynamics(states, plan[:, C + 1 : C + n + 1])
 
     def _set_action_bounds(self, spec: Any) -> None:
         """Per-dimension bounds ``[action_dim]`` from a (possibly batched) TorchRL spec: the tightest over the batch."""
@@ -438,7 +462,9 @@ class TrajectoryPlanner(TensorDictModuleBase):
             self.action_low = self.action_high = None
             return
         if low.shape[-1] != self.action_dim:
-            raise ValueError(f"action_spec has shape {list(low.shape)}, the inverse dynamics outputs {self.action_dim}.")
+            raise ValueError(
+                f"action_spec has shape {list(low.shape)}, the inverse dynamics outputs {self.action_dim}."
+            )
         low = low.reshape(-1, self.action_dim).amax(0).float()
         high = high.reshape(-1, self.action_dim).amin(0).float()
         self.register_buffer("action_low", low, persistent=False)
@@ -450,5 +476,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
     def extra_repr(self) -> str:
-        return (f"sampler={self.sampler!r}, horizon={self.horizon}, history_length={self.history_length}, "
-                f"target_return={self.target_return}, guidance_scale={self.guidance_scale}, goal_key={self.goal_key!r}")
+        return (
+            f"sampler={self.sampler!r}, horizon={self.horizon}, history_length={self.history_length}, "
+            f"target_return={self.target_return}, guidance_scale={self.guidance_scale}, goal_key={self.goal_key!r}"
+        )

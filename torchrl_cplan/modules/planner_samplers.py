@@ -4,6 +4,7 @@ A planner holds one of them and calls ``sampler(denoiser, x_T_unit, return_to_go
 inpaint=..., generator=...)`` where ``x_T_unit`` is standard normal noise; the sampler scales it by its first noise
 level. Everything else about planning is shared (see :class:`~torchrl_cplan.modules.TrajectoryPlanner`).
 """
+
 from __future__ import annotations
 
 from typing import Callable, Sequence
@@ -44,11 +45,17 @@ class HeunPlanSampler:
         if int(num_steps) != num_steps or num_steps < 1:
             raise ValueError(f"num_steps must be a positive integer, found {num_steps}.")
         if not (S_churn >= 0 and S_noise >= 0 and 0 <= S_min <= S_max):
-            raise ValueError(f"Need S_churn >= 0, S_noise >= 0 and 0 <= S_min <= S_max, found S_churn={S_churn}, "
-                             f"S_noise={S_noise}, S_min={S_min}, S_max={S_max}.")
+            raise ValueError(
+                f"Need S_churn >= 0, S_noise >= 0 and 0 <= S_min <= S_max, found S_churn={S_churn}, "
+                f"S_noise={S_noise}, S_min={S_min}, S_max={S_max}."
+            )
         self.num_steps = int(num_steps)
-        self.churn = {"S_churn": float(S_churn), "S_min": float(S_min), "S_max": float(S_max),
-                      "S_noise": float(S_noise)}
+        self.churn = {
+            "S_churn": float(S_churn),
+            "S_min": float(S_min),
+            "S_max": float(S_max),
+            "S_noise": float(S_noise),
+        }
         if num_steps == 1:
             self.sigmas = [float(sigma_max)]
         else:

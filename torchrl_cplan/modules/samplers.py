@@ -7,6 +7,7 @@ Both take the initial sample ``x`` at the first noise level (k-diffusion's conve
 an ``inpaint`` hook that writes the known states (the history) into ``x`` before every network call and after the
 last step, and a ``torch.Generator`` for all the randomness they draw. Schedules are handled in float64.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,7 +52,8 @@ def guided_denoise(
     sigma = sigma.expand(batch_shape) if sigma.ndim == 0 else sigma
     keep = torch.zeros(batch_shape, dtype=torch.bool, device=x.device)
     both = denoiser(
-        torch.cat([x, x]), torch.cat([sigma, sigma]),
+        torch.cat([x, x]),
+        torch.cat([sigma, sigma]),
         return_to_go=torch.cat([return_to_go, return_to_go]),
         drop_mask=torch.cat([keep, ~keep]),
     )

@@ -1,4 +1,5 @@
 """The temporal U-Net of Janner et al. (2022), as used by Decision Diffuser: ``x: [*B, L, obs_dim]`` -> same shape."""
+
 from __future__ import annotations
 
 import copy
@@ -104,7 +105,10 @@ class TemporalUnet(nn.Module):
             )
         mid = dims[-1]
         self.mid = nn.ModuleList(
-            [ResidualTemporalBlock(mid, mid, embed_dim, kernel_size), ResidualTemporalBlock(mid, mid, embed_dim, kernel_size)]
+            [
+                ResidualTemporalBlock(mid, mid, embed_dim, kernel_size),
+                ResidualTemporalBlock(mid, mid, embed_dim, kernel_size),
+            ]
         )
         self.ups = nn.ModuleList()
         for d_in, d_out in reversed(in_out[1:]):
@@ -150,8 +154,10 @@ class TemporalUnet(nn.Module):
         emb = self.noise_embedding(c_noise)
         if guidance_scale is not None:
             if self.guidance_embedding is None:
-                raise ValueError("guidance_scale was given but this network has no guidance embedding "
-                                 "(build it with guidance_conditioned=True or with_guidance()).")
+                raise ValueError(
+                    "guidance_scale was given but this network has no guidance embedding "
+                    "(build it with guidance_conditioned=True or with_guidance())."
+                )
             emb = emb + self.guidance_embedding(guidance_scale)
         elif self.guidance_embedding is not None:
             raise ValueError("This network takes the guidance scale as input: pass guidance_scale.")

@@ -1,4 +1,5 @@
 """Reading trajectory windows from a tensordict and the masked per-sample mean shared by the sequence losses."""
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """GuidedConsistencyDistillationLoss: one-stage guided consistency distillation (the paper's Algorithm 1)."""
+
 from __future__ import annotations
 
 import torch
@@ -77,8 +78,9 @@ class GuidedConsistencyDistillationLoss(LossModule):
         if weighting not in ("uniform", "inverse_step"):
             raise ValueError(f"weighting must be 'uniform' or 'inverse_step', found {weighting!r}.")
         if not guidance_scale_min <= guidance_scale_max:
-            raise ValueError(f"Need guidance_scale_min <= guidance_scale_max, found {guidance_scale_min}, "
-                             f"{guidance_scale_max}.")
+            raise ValueError(
+                f"Need guidance_scale_min <= guidance_scale_max, found {guidance_scale_min}, {guidance_scale_max}."
+            )
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', found {reduction!r}.")
         if student.obs_dim != teacher.obs_dim:
@@ -124,10 +126,12 @@ class GuidedConsistencyDistillationLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x0, return_to_go, loss_mask = read_windows(self, tensordict, self.teacher_network.obs_dim)
         batch_shape, device, dtype = x0.shape[:-2], x0.device, x0.dtype
-        # Algorithm 1, line 4: n ~ U{1..N-1} (0-based here: t_n = sigmas[n], t_{n+1} = sigmas[n + 1]); w ~ U[w_min, w_max].
+        # Algorithm 1, line 4: n ~ U{1..N-1} (0-based: t_n = sigmas[n], t_{n+1} = sigmas[n + 1]); w ~ U[w_min, w_max].
         n = torch.randint(0, self.num_scales - 1, batch_shape, device=device)
         t_n, t_next = self.sigmas[n].to(dtype), self.sigmas[n + 1].to(dtype)
-        w = torch.empty(batch_shape, device=device, dtype=dtype).uniform_(self.guidance_scale_min, self.guidance_scale_max)
+        w = torch.empty(batch_shape, device=device, dtype=dtype).uniform_(
+            self.guidance_scale_min, self.guidance_scale_max
+        )
         # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
         x_next = self._known(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), x0)
         with torch.no_grad():

@@ -1,4 +1,5 @@
 """EDMLoss: the denoiser term of the paper's eq. 4, in TorchRL's LossModule conventions."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -1,4 +1,5 @@
 """InverseDynamicsLoss: the second term of the paper's eq. 4, ``||a - h(s, s')||^2`` on (s, a, s') pairs."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

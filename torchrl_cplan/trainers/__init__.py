@@ -1,4 +1,5 @@
 """Training helpers for the examples: EMA of weights, exact-resume state, loggers, distributed set-up."""
+
 from torchrl_cplan.trainers.distributed import DistributedContext, init_distributed, parameters_fingerprint
 from torchrl_cplan.trainers.ema import ExponentialMovingAverage
 from torchrl_cplan.trainers.logging import make_logger, wandb_mode

@@ -4,6 +4,7 @@ Each process samples its own batches (its replay-buffer generator is seeded with
 loss, and :class:`torch.nn.parallel.DistributedDataParallel` averages the gradients, so the weights stay identical
 on every rank. Rank 0 alone logs, shows progress bars and writes checkpoints.
 """
+
 from __future__ import annotations
 
 import os

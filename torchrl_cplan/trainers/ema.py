@@ -3,6 +3,7 @@
 Measured here (REFERENCES.md): sampling a CPU-trained teacher with its raw weights instead of an EMA of them lost
 about 17 normalised points on hopper, so every trainer keeps one and writes it into the checkpoint's sampling slots.
 """
+
 from __future__ import annotations
 
 import copy

@@ -4,6 +4,7 @@ wandb runs online only when it has an API key (``WANDB_API_KEY`` or a ``~/.netrc
 server answers a TCP probe within ``probe_timeout`` seconds; otherwise it runs offline and writes its run files under
 ``<log_dir>/wandb`` (``wandb sync`` uploads them later). ``WANDB_INIT_TIMEOUT`` is bounded in every case.
 """
+
 from __future__ import annotations
 
 import netrc
@@ -109,11 +110,14 @@ def make_logger(
     if backend == "wandb":
         resolved = wandb_mode(mode)
         os.environ["WANDB_MODE"] = resolved
-        os.environ["WANDB_INIT_TIMEOUT"] = str(min(float(os.environ.get("WANDB_INIT_TIMEOUT", init_timeout)),
-                                                   init_timeout))
+        os.environ["WANDB_INIT_TIMEOUT"] = str(
+            min(float(os.environ.get("WANDB_INIT_TIMEOUT", init_timeout)), init_timeout)
+        )
         os.environ.setdefault("WANDB_SILENT", "true")
         kwargs["wandb_kwargs"] = {
-            "project": project, "offline": resolved == "offline", "mode": resolved,
+            "project": project,
+            "offline": resolved == "offline",
+            "mode": resolved,
             "config": dict(config or {}),
         }
     elif backend == "tensorboard":

@@ -3,6 +3,7 @@
 A trainer that restores the weights, the optimiser, the scheduler, the step and the states returned by
 :func:`capture_rng_state` right before its next gradient step continues bit for bit (on CPU) as if never stopped.
 """
+
 from __future__ import annotations
 
 import random
@@ -44,8 +45,9 @@ def restore_rng_state(state: Mapping, generators: Mapping[str, torch.Generator] 
         torch.cuda.set_rng_state_all(state["cuda"])
     for name, g in (generators or {}).items():
         if name not in state["generators"]:
-            raise KeyError(f"The checkpoint holds no state for the generator {name!r} "
-                           f"(found {sorted(state['generators'])}).")
+            raise KeyError(
+                f"The checkpoint holds no state for the generator {name!r} (found {sorted(state['generators'])})."
+            )
         g.set_state(state["generators"][name])
 
 

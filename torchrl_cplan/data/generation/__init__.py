@@ -2,6 +2,7 @@
 
 These are D4RL-style datasets generated here, not the D4RL files. See :mod:`.recipes` for names and ids.
 """
+
 from torchrl_cplan.data.generation.policies import (
     POLICIES_ENV_VAR,
     BehaviorPolicy,

@@ -7,6 +7,7 @@ generator finishes is the folder renamed into place. A dataset that already exis
 ``overwrite=True``, by two renames (old -> hidden trash, staged -> final), so a reader never sees a half-written
 dataset and an interrupted run leaves nothing behind. Hidden folders are ignored by ``minari.list_local_datasets``.
 """
+
 from __future__ import annotations
 
 import os
@@ -106,7 +107,9 @@ class AtomicDatasetWriter:
         data_path = self._staging / self.dataset_id / "data"
         data_path.mkdir(parents=True)
         self._storage = MinariStorage.new(
-            data_path, observation_space=self.observation_space, action_space=self.action_space,
+            data_path,
+            observation_space=self.observation_space,
+            action_space=self.action_space,
             env_spec=self.env_spec,
         )
         return self

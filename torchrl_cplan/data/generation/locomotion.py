@@ -10,6 +10,7 @@ One environment, one ``numpy.random.Generator`` for the action noise, ``env.rese
 resets afterwards: a run is reproducible bit for bit given its seed. The last episode of a stream is cut at the step
 budget and marked truncated.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -184,43 +185,56 @@ def generate_locomotion(
         parts = [("medium", n_steps // 2), ("expert", n_steps - n_steps // 2)]
     else:
         raise KeyError(f"unknown locomotion dataset kind {kind!r}")
-    policies = [(None if p is None else load_behavior_policy(LOCOMOTION_POLICIES[task][p], policies_dir), s)
-                for p, s in parts]
+    policies = [
+        (None if p is None else load_behavior_policy(LOCOMOTION_POLICIES[task][p], policies_dir), s) for p, s in parts
+    ]
     env = gym.make(LOCOMOTION_ENVS[task])
     for policy, _ in policies:
         if policy is not None:
             policy.check_observation_size(env.observation_space.shape[0])
     lo, hi = REFERENCE_SCORES[task]
     parts_meta = []
-    with AtomicDatasetWriter(dataset_id, env.observation_space, env.action_space, env.spec,
-                             root=root, overwrite=overwrite) as writer:
+    with AtomicDatasetWriter(
+        dataset_id, env.observation_space, env.action_space, env.spec, root=root, overwrite=overwrite
+    ) as writer:
         bar = progress_bar(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
         for i, (policy, steps) in enumerate(policies):
             stats = RolloutStats()
             first = writer.total_episodes
             for episode in rollout_episodes(env, steps, seed + i, policy, stats, bar):
                 writer.add_episode(dataclasses.replace(episode, id=writer.total_episodes))
-            parts_meta.append({
-                "role": parts[i][0] or "random",
-                "policy_file": None if policy is None else policy.file,
-                "policy_sha256": None if policy is None else policy.sha256,
-                "policy_algorithm": None if policy is None else policy.manifest_entry["algorithm"],
-                "actions": "uniform" if policy is None else "sampled",
-                "seed": seed + i, "steps": steps,
-                "episodes": [first, writer.total_episodes],
-                **stats.summary(task),
-            })
+            parts_meta.append(
+                {
+                    "role": parts[i][0] or "random",
+                    "policy_file": None if policy is None else policy.file,
+                    "policy_sha256": None if policy is None else policy.sha256,
+                    "policy_algorithm": None if policy is None else policy.manifest_entry["algorithm"],
+                    "actions": "uniform" if policy is None else "sampled",
+                    "seed": seed + i,
+                    "steps": steps,
+                    "episodes": [first, writer.total_episodes],
+                    **stats.summary(task),
+                }
+            )
         bar.close()
         algorithm = "+".join(p["policy_file"] or "uniform-random" for p in parts_meta)
-        writer.update_metadata({
-            "algorithm_name": f"{kind} ({algorithm})",
-            "description": f"{task} {kind}: {DISCLAIMER}",
-            "ref_min_score": lo, "ref_max_score": hi,
-            "cplan": {
-                "recipe": f"{task}-{kind}", "kind": kind, "env_id": LOCOMOTION_ENVS[task], "seed": seed,
-                "steps": n_steps, "generator_version": GENERATOR_VERSION, "parts": parts_meta,
-                "reference_scores": {"min": lo, "max": hi, "source": "D4RL (Fu et al. 2020)"},
-                "note": DISCLAIMER,
-            },
-        })
+        writer.update_metadata(
+            {
+                "algorithm_name": f"{kind} ({algorithm})",
+                "description": f"{task} {kind}: {DISCLAIMER}",
+                "ref_min_score": lo,
+                "ref_max_score": hi,
+                "cplan": {
+                    "recipe": f"{task}-{kind}",
+                    "kind": kind,
+                    "env_id": LOCOMOTION_ENVS[task],
+                    "seed": seed,
+                    "steps": n_steps,
+                    "generator_version": GENERATOR_VERSION,
+                    "parts": parts_meta,
+                    "reference_scores": {"min": lo, "max": hi, "source": "D4RL (Fu et al. 2020)"},
+                    "note": DISCLAIMER,
+                },
+            }
+        )
     return dataset_id

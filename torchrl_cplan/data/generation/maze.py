@@ -16,6 +16,7 @@ reset_target=False, reward_type="sparse"`` with the registered episode lengths (
 steps, as D4RL maze2d), a fresh ``reset(seed=seed + i)`` per episode; the return counts the steps spent within 0.45
 of the goal. References: the mean return of uniform random actions and of the noiseless controller.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -34,8 +35,14 @@ from torchrl_cplan.data.generation._minari import AtomicDatasetWriter
 from torchrl_cplan.data.generation.locomotion import DISCLAIMER, GENERATOR_VERSION
 from torchrl_cplan.progress import progress_bar
 
-__all__ = ["MAZE_ENVS", "WaypointController", "evaluate_maze_policy", "generate_maze", "make_maze_env",
-           "private_maze_files"]
+__all__ = [
+    "MAZE_ENVS",
+    "WaypointController",
+    "evaluate_maze_policy",
+    "generate_maze",
+    "make_maze_env",
+    "private_maze_files",
+]
 
 gym.register_envs(gymnasium_robotics)
 
@@ -116,8 +123,12 @@ class WaypointController:
                 i, j = queue.popleft()
                 for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
                     n = (i + di, j + dj)
-                    if n not in parent and 0 <= n[0] < self.free.shape[0] and 0 <= n[1] < self.free.shape[1] \
-                            and self.free[n]:
+                    if (
+                        n not in parent
+                        and 0 <= n[0] < self.free.shape[0]
+                        and 0 <= n[1] < self.free.shape[1]
+                        and self.free[n]
+                    ):
                         parent[n] = (i, j)
                         queue.append(n)
             self._next_cell[goal_cell] = parent
@@ -140,10 +151,13 @@ class WaypointController:
 
 def _episode(buf: dict, episode_id: int, seed: int | None) -> EpisodeBuffer:
     return EpisodeBuffer(
-        id=episode_id, seed=seed,
+        id=episode_id,
+        seed=seed,
         observations={k: np.asarray(v) for k, v in buf["obs"].items()},
         actions=np.asarray(buf["actions"], dtype=np.float32),
-        rewards=buf["rewards"], terminations=[False] * len(buf["rewards"]), truncations=buf["truncs"],
+        rewards=buf["rewards"],
+        terminations=[False] * len(buf["rewards"]),
+        truncations=buf["truncs"],
     )
 
 
@@ -151,8 +165,15 @@ def _new_buffer(obs: dict) -> dict:
     return {"obs": {k: [v.copy()] for k, v in obs.items()}, "actions": [], "rewards": [], "truncs": []}
 
 
-def stream_episodes(maze: str, n_steps: int, seed: int, noise_std: float = 0.5, max_segment_steps: int = 1000,
-                    stats: dict | None = None, progress: tqdm | None = None):
+def stream_episodes(
+    maze: str,
+    n_steps: int,
+    seed: int,
+    noise_std: float = 0.5,
+    max_segment_steps: int = 1000,
+    stats: dict | None = None,
+    progress: tqdm | None = None,
+):
     """The continuing controller stream cut into goal-reaching episodes (module docstring), ``n_steps`` in total.
 
     Args:
@@ -200,8 +221,9 @@ def stream_episodes(maze: str, n_steps: int, seed: int, noise_std: float = 0.5, 
             buf, episode_id = _new_buffer(obs), episode_id + 1
 
 
-def evaluate_maze_policy(maze: str, policy: str = "controller", n_episodes: int = 50, seed: int = 0,
-                         noise_std: float = 0.0) -> dict:
+def evaluate_maze_policy(
+    maze: str, policy: str = "controller", n_episodes: int = 50, seed: int = 0, noise_std: float = 0.0
+) -> dict:
     """Mean undiscounted return under the evaluation protocol (module docstring).
 
     Args:
@@ -239,13 +261,25 @@ def evaluate_maze_policy(maze: str, policy: str = "controller", n_episodes: int 
             done = terminated or truncated
         returns.append(total)
         successes.append(success)
-    return {"mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-            "episodes": n_episodes, "episode_length": env.spec.max_episode_steps,
-            "success_rate": float(np.mean(successes))}
+    return {
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "episodes": n_episodes,
+        "episode_length": env.spec.max_episode_steps,
+        "success_rate": float(np.mean(successes)),
+    }
 
 
-def generate_maze(maze: str, dataset_id: str, n_steps: int, seed: int = 0, noise_std: float = 0.5,
-                  root: str | os.PathLike | None = None, overwrite: bool = False, progress: bool = False) -> str:
+def generate_maze(
+    maze: str,
+    dataset_id: str,
+    n_steps: int,
+    seed: int = 0,
+    noise_std: float = 0.5,
+    root: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> str:
     """Generate and atomically save one PointMaze dataset from the noisy waypoint-controller stream.
 
     Args:
@@ -271,8 +305,9 @@ def generate_maze(maze: str, dataset_id: str, n_steps: int, seed: int = 0, noise
     env = make_maze_env(maze, stream=True)
     eval_env = make_maze_env(maze)
     stats: dict = {}
-    with AtomicDatasetWriter(dataset_id, env.observation_space, env.action_space, env.spec, eval_env.spec,
-                             root=root, overwrite=overwrite) as writer:
+    with AtomicDatasetWriter(
+        dataset_id, env.observation_space, env.action_space, env.spec, eval_env.spec, root=root, overwrite=overwrite
+    ) as writer:
         bar = progress_bar(total=n_steps, desc=dataset_id, disable=not progress, unit="step")
         for episode in stream_episodes(maze, n_steps, seed, noise_std, stats=stats, progress=bar):
             writer.add_episode(episode)
@@ -282,19 +317,27 @@ def generate_maze(maze: str, dataset_id: str, n_steps: int, seed: int = 0, noise
         stats["success_rate"] = stats["goals_reached"] / max(attempts, 1)
         stats["mean_steps_per_goal"] = float(np.mean(steps_per_goal)) if steps_per_goal else None
         lo, hi = REFERENCE_SCORES[task]
-        writer.update_metadata({
-            "algorithm_name": f"waypoint-controller (BFS + PD, noise std {noise_std})",
-            "description": f"{task}: continuing goal-reaching stream. {DISCLAIMER}",
-            "ref_min_score": lo, "ref_max_score": hi,
-            "cplan": {
-                "recipe": task, "kind": "waypoint-controller", "env_id": MAZE_ENVS[maze], "seed": seed,
-                "steps": n_steps, "noise_std": noise_std, "generator_version": GENERATOR_VERSION,
-                "controller": {"kp": 10.0, "kd": 1.0, "path": "BFS over grid cells"},
-                "stream": stats,
-                "reference_scores": {"min": lo, "max": hi, "source": reference_source(task)},
-                "evaluation_protocol": "continuing_task=True, reset_target=False, sparse reward, registered "
-                                       f"episode length {eval_env.spec.max_episode_steps} steps",
-                "note": DISCLAIMER,
-            },
-        })
+        writer.update_metadata(
+            {
+                "algorithm_name": f"waypoint-controller (BFS + PD, noise std {noise_std})",
+                "description": f"{task}: continuing goal-reaching stream. {DISCLAIMER}",
+                "ref_min_score": lo,
+                "ref_max_score": hi,
+                "cplan": {
+                    "recipe": task,
+                    "kind": "waypoint-controller",
+                    "env_id": MAZE_ENVS[maze],
+                    "seed": seed,
+                    "steps": n_steps,
+                    "noise_std": noise_std,
+                    "generator_version": GENERATOR_VERSION,
+                    "controller": {"kp": 10.0, "kd": 1.0, "path": "BFS over grid cells"},
+                    "stream": stats,
+                    "reference_scores": {"min": lo, "max": hi, "source": reference_source(task)},
+                    "evaluation_protocol": "continuing_task=True, reset_target=False, sparse reward, registered "
+                    f"episode length {eval_env.spec.max_episode_steps} steps",
+                    "note": DISCLAIMER,
+                },
+            }
+        )
     return dataset_id

@@ -11,6 +11,7 @@ entry states the exact forward computation, which :class:`BehaviorPolicy` implem
   feature ``1 - t / 1000`` appended to the observation before normalisation.
 - ``linear``    (ars): ``action = clip(action_net.weight @ o_norm, -1, 1)``.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -183,11 +184,27 @@ class BehaviorPolicy:
 
 
 _REQUIRED_KEYS = {
-    "squashed": ("actor.latent_pi.0.weight", "actor.latent_pi.0.bias", "actor.latent_pi.2.weight",
-                 "actor.latent_pi.2.bias", "actor.mu.weight", "actor.mu.bias", "actor.log_std.weight",
-                 "actor.log_std.bias"),
-    "gaussian": ("body.0.weight", "body.0.bias", "body.2.weight", "body.2.bias", "action_net.weight",
-                 "action_net.bias", "obs_mean", "obs_var", "log_std"),
+    "squashed": (
+        "actor.latent_pi.0.weight",
+        "actor.latent_pi.0.bias",
+        "actor.latent_pi.2.weight",
+        "actor.latent_pi.2.bias",
+        "actor.mu.weight",
+        "actor.mu.bias",
+        "actor.log_std.weight",
+        "actor.log_std.bias",
+    ),
+    "gaussian": (
+        "body.0.weight",
+        "body.0.bias",
+        "body.2.weight",
+        "body.2.bias",
+        "action_net.weight",
+        "action_net.bias",
+        "obs_mean",
+        "obs_var",
+        "log_std",
+    ),
     "linear": ("action_net.weight", "obs_mean", "obs_var"),
 }
 

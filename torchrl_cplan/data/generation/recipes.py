@@ -5,6 +5,7 @@ local Minari ids ``cplan/<task>/<kind>-v0`` and ``cplan/pointmaze/<maze>-v0``, s
 (``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``). Default sizes follow the paper's Table 4 (random and expert:
 1M). All are D4RL-style datasets generated on Gymnasium v5 / PointMaze, not the D4RL files.
 """
+
 from __future__ import annotations
 
 import os
@@ -41,10 +42,15 @@ class Recipe:
 
 
 _TABLE4 = {  # paper Table 4 sizes
-    ("hopper", "medium-expert"): 2_000_000, ("hopper", "medium"): 1_000_000, ("hopper", "medium-replay"): 402_000,
-    ("halfcheetah", "medium-expert"): 2_000_000, ("halfcheetah", "medium"): 1_000_000,
-    ("halfcheetah", "medium-replay"): 202_000, ("walker2d", "medium-expert"): 2_000_000,
-    ("walker2d", "medium"): 1_000_000, ("walker2d", "medium-replay"): 302_000,
+    ("hopper", "medium-expert"): 2_000_000,
+    ("hopper", "medium"): 1_000_000,
+    ("hopper", "medium-replay"): 402_000,
+    ("halfcheetah", "medium-expert"): 2_000_000,
+    ("halfcheetah", "medium"): 1_000_000,
+    ("halfcheetah", "medium-replay"): 202_000,
+    ("walker2d", "medium-expert"): 2_000_000,
+    ("walker2d", "medium"): 1_000_000,
+    ("walker2d", "medium-replay"): 302_000,
 }
 _MAZE_STEPS = {"umaze": 1_000_000, "medium": 2_000_000, "large": 4_000_000}
 
@@ -53,11 +59,18 @@ def _build() -> dict[str, Recipe]:
     recipes = {}
     for task in ("hopper", "halfcheetah", "walker2d"):
         for kind in ("random", "medium", "expert", "medium-expert", "medium-replay"):
-            recipes[f"{task}-{kind}"] = Recipe(f"{task}-{kind}", f"cplan/{task}/{kind}-v0", task, kind,
-                                               _TABLE4.get((task, kind), 1_000_000), kind != "random")
+            recipes[f"{task}-{kind}"] = Recipe(
+                f"{task}-{kind}",
+                f"cplan/{task}/{kind}-v0",
+                task,
+                kind,
+                _TABLE4.get((task, kind), 1_000_000),
+                kind != "random",
+            )
     for maze, steps in _MAZE_STEPS.items():
-        recipes[f"pointmaze-{maze}"] = Recipe(f"pointmaze-{maze}", f"cplan/pointmaze/{maze}-v0", f"pointmaze-{maze}",
-                                              "maze", steps, False)
+        recipes[f"pointmaze-{maze}"] = Recipe(
+            f"pointmaze-{maze}", f"cplan/pointmaze/{maze}-v0", f"pointmaze-{maze}", "maze", steps, False
+        )
     return recipes
 
 
@@ -84,9 +97,16 @@ def get_recipe(name: str) -> Recipe:
     raise KeyError(f"unknown dataset {name!r}; known: {', '.join(RECIPES)}")
 
 
-def make_dataset(name: str, steps: int | None = None, seed: int = 0, policies_dir: str | os.PathLike | None = None,
-                 root: str | os.PathLike | None = None, overwrite: bool = False, progress: bool = False,
-                 **kwargs) -> str:
+def make_dataset(
+    name: str,
+    steps: int | None = None,
+    seed: int = 0,
+    policies_dir: str | os.PathLike | None = None,
+    root: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    **kwargs,
+) -> str:
     """Generate one dataset of the registry and save it atomically as a local Minari dataset.
 
     Args:
@@ -108,8 +128,10 @@ def make_dataset(name: str, steps: int | None = None, seed: int = 0, policies_di
     """
     recipe = get_recipe(name)
     if recipe.exists(root) and not overwrite:
-        raise FileExistsError(f"dataset {recipe.dataset_id} already exists at {dataset_path(recipe.dataset_id, root)};"
-                              " pass overwrite=True (CLI: --overwrite) to replace it")
+        raise FileExistsError(
+            f"dataset {recipe.dataset_id} already exists at {dataset_path(recipe.dataset_id, root)};"
+            " pass overwrite=True (CLI: --overwrite) to replace it"
+        )
     n_steps = int(steps if steps is not None else recipe.default_steps)
     if n_steps < 2:
         raise ValueError(f"steps must be at least 2, got {n_steps}")
@@ -121,9 +143,11 @@ def make_dataset(name: str, steps: int | None = None, seed: int = 0, policies_di
     if recipe.kind == "medium-replay":
         from torchrl_cplan.data.generation.replay import generate_medium_replay
 
-        return generate_medium_replay(recipe.task, recipe.dataset_id, n_steps, policies_dir=policies_dir,
-                                      **common, **kwargs)
+        return generate_medium_replay(
+            recipe.task, recipe.dataset_id, n_steps, policies_dir=policies_dir, **common, **kwargs
+        )
     from torchrl_cplan.data.generation.locomotion import generate_locomotion
 
-    return generate_locomotion(recipe.task, recipe.kind, recipe.dataset_id, n_steps, policies_dir=policies_dir,
-                               **common, **kwargs)
+    return generate_locomotion(
+        recipe.task, recipe.kind, recipe.dataset_id, n_steps, policies_dir=policies_dir, **common, **kwargs
+    )

@@ -13,6 +13,7 @@ The run checkpoints itself (networks, optimiser, target networks, the transition
 every evaluation, atomically, beside the dataset; an interrupted run resumes from there. The episode that was cut
 by the interruption ends as truncated in the data, and collection restarts with a fresh episode.
 """
+
 from __future__ import annotations
 
 import os
@@ -74,16 +75,22 @@ def _make_agent(env, hidden: int):
 
     action_spec = env.action_spec_unbatched
     act_dim = action_spec.shape[-1]
-    actor_net = nn.Sequential(MLP(num_cells=[hidden, hidden], out_features=2 * act_dim, activation_class=nn.ReLU),
-                              NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
+    actor_net = nn.Sequential(
+        MLP(num_cells=[hidden, hidden], out_features=2 * act_dim, activation_class=nn.ReLU),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"], spec=action_spec, distribution_class=TanhNormal,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high, "tanh_loc": False},
-        default_interaction_type=InteractionType.RANDOM, return_log_prob=False,
+        default_interaction_type=InteractionType.RANDOM,
+        return_log_prob=False,
     )
-    qvalue = ValueOperator(MLP(num_cells=[hidden, hidden], out_features=1, activation_class=nn.ReLU),
-                           in_keys=["action", "observation"])
+    qvalue = ValueOperator(
+        MLP(num_cells=[hidden, hidden], out_features=1, activation_class=nn.ReLU), in_keys=["action", "observation"]
+    )
     with torch.no_grad():
         td = env.fake_tensordict()
         actor(td)
@@ -102,9 +109,15 @@ def _evaluate(env, actor, episodes: int) -> float:
     return float(np.mean(returns))
 
 
-def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int = 0,
-                  config: SACReplayConfig | None = None, progress: bool = False,
-                  checkpoint_path: str | os.PathLike | None = None) -> tuple[TensorDict, dict]:
+def run_sac_until(
+    env_id: str,
+    target_return: float,
+    max_steps: int,
+    seed: int = 0,
+    config: SACReplayConfig | None = None,
+    progress: bool = False,
+    checkpoint_path: str | os.PathLike | None = None,
+) -> tuple[TensorDict, dict]:
     """Train SAC until the evaluation return reaches ``target_return`` or ``max_steps`` frames are collected.
 
     Args:
@@ -136,8 +149,15 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
     torch.manual_seed(seed)
     env, eval_env = _make_env(env_id, seed), _make_env(env_id, seed + 1)
     actor, qvalue = _make_agent(env, cfg.hidden)
-    loss = SACLoss(actor_network=actor, qvalue_network=qvalue, num_qvalue_nets=2, loss_function="l2",
-                   delay_actor=False, delay_qvalue=True, alpha_init=1.0)
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=1.0,
+    )
     loss.make_value_estimator(gamma=cfg.gamma)
     target_updater = SoftUpdate(loss, eps=cfg.tau_polyak)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
@@ -157,9 +177,15 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
         torch.set_rng_state(state["torch_rng"])
         env.set_seed(seed + 1000 * resumes)
     random_frames = max(0, min(cfg.init_random_frames, max_steps // 2) - frames)
-    collector = Collector(env, actor, frames_per_batch=min(cfg.frames_per_batch, max_steps),
-                          total_frames=max(max_steps - frames, 1), init_random_frames=random_frames,
-                          reset_at_each_iter=False, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=min(cfg.frames_per_batch, max_steps),
+        total_frames=max(max_steps - frames, 1),
+        init_random_frames=random_frames,
+        reset_at_each_iter=False,
+        auto_register_policy_transforms=False,
+    )
     collector.set_seed(seed + 1000 * resumes)
     final_return, reached = (evaluations[-1][1] if evaluations else float("nan")), False
     bar = progress_bar(total=max_steps, initial=frames, desc=f"SAC {env_id}", disable=not progress, unit="step")
@@ -190,18 +216,34 @@ def run_sac_until(env_id: str, target_return: float, max_steps: int, seed: int =
             if checkpoint_path is not None:
                 from torchrl_cplan.checkpoint import atomic_torch_save
 
-                atomic_torch_save(checkpoint_path, {
-                    "loss": loss.state_dict(), "optimiser": optimiser.state_dict(), "transitions": buffer[:frames],
-                    "frames": frames, "grad_steps": grad_steps, "evaluations": evaluations, "next_eval": next_eval,
-                    "resumes": resumes, "torch_rng": torch.get_rng_state(),
-                })
+                atomic_torch_save(
+                    checkpoint_path,
+                    {
+                        "loss": loss.state_dict(),
+                        "optimiser": optimiser.state_dict(),
+                        "transitions": buffer[:frames],
+                        "frames": frames,
+                        "grad_steps": grad_steps,
+                        "evaluations": evaluations,
+                        "next_eval": next_eval,
+                        "resumes": resumes,
+                        "torch_rng": torch.get_rng_state(),
+                    },
+                )
         if frames >= max_steps:
             break
     bar.close()
     collector.shutdown()
-    info = {"env_steps": frames, "final_eval_return": final_return, "reached_target": reached,
-            "target_return": float(target_return), "evaluations": evaluations, "gradient_steps": grad_steps,
-            "resumes": resumes, "config": cfg.__dict__.copy()}
+    info = {
+        "env_steps": frames,
+        "final_eval_return": final_return,
+        "reached_target": reached,
+        "target_return": float(target_return),
+        "evaluations": evaluations,
+        "gradient_steps": grad_steps,
+        "resumes": resumes,
+        "config": cfg.__dict__.copy(),
+    }
     return buffer[:frames], info
 
 
@@ -228,19 +270,32 @@ def episodes_from_transitions(data: TensorDict) -> list[EpisodeBuffer]:
     episodes, start = [], 0
     for i, end in enumerate(ends):
         sl = slice(start, end + 1)
-        episodes.append(EpisodeBuffer(
-            id=i, observations=np.concatenate([obs[sl], next_obs[end:end + 1]]), actions=actions[sl],
-            rewards=rewards[sl].tolist(), terminations=terms[sl].astype(bool).tolist(),
-            truncations=truncs[sl].astype(bool).tolist(),
-        ))
+        episodes.append(
+            EpisodeBuffer(
+                id=i,
+                observations=np.concatenate([obs[sl], next_obs[end : end + 1]]),
+                actions=actions[sl],
+                rewards=rewards[sl].tolist(),
+                terminations=terms[sl].astype(bool).tolist(),
+                truncations=truncs[sl].astype(bool).tolist(),
+            )
+        )
         start = end + 1
     return episodes
 
 
-def generate_medium_replay(task: str, dataset_id: str, n_steps: int, seed: int = 0,
-                           policies_dir: str | os.PathLike | None = None, root: str | os.PathLike | None = None,
-                           overwrite: bool = False, progress: bool = False, target_score: float | None = None,
-                           config: SACReplayConfig | None = None) -> str:
+def generate_medium_replay(
+    task: str,
+    dataset_id: str,
+    n_steps: int,
+    seed: int = 0,
+    policies_dir: str | os.PathLike | None = None,
+    root: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    target_score: float | None = None,
+    config: SACReplayConfig | None = None,
+) -> str:
     """Run SAC until medium level (or ``n_steps`` frames) and save its replay buffer atomically.
 
     Args:
@@ -259,8 +314,12 @@ def generate_medium_replay(task: str, dataset_id: str, n_steps: int, seed: int =
         The dataset id.
     """
     from torchrl_cplan.data.generation._minari import AtomicDatasetWriter, dataset_path
-    from torchrl_cplan.data.generation.locomotion import (DISCLAIMER, GENERATOR_VERSION, LOCOMOTION_ENVS,
-                                                          LOCOMOTION_POLICIES)
+    from torchrl_cplan.data.generation.locomotion import (
+        DISCLAIMER,
+        GENERATOR_VERSION,
+        LOCOMOTION_ENVS,
+        LOCOMOTION_POLICIES,
+    )
     from torchrl_cplan.data.generation.policies import read_manifest
     from torchrl_cplan.data.scores import REFERENCE_SCORES
 
@@ -285,22 +344,33 @@ def generate_medium_replay(task: str, dataset_id: str, n_steps: int, seed: int =
     import gymnasium as gym
 
     env = gym.make(env_id)
-    with AtomicDatasetWriter(dataset_id, env.observation_space, env.action_space, env.spec,
-                             root=root, overwrite=overwrite) as writer:
+    with AtomicDatasetWriter(
+        dataset_id, env.observation_space, env.action_space, env.spec, root=root, overwrite=overwrite
+    ) as writer:
         for episode in episodes_from_transitions(data):
             writer.add_episode(episode)
-        writer.update_metadata({
-            "algorithm_name": "torchrl SACLoss replay buffer (medium-replay)",
-            "description": f"{task} medium-replay: {DISCLAIMER}",
-            "ref_min_score": lo, "ref_max_score": hi,
-            "cplan": {
-                "recipe": f"{task}-medium-replay", "kind": "medium-replay", "env_id": env_id, "seed": seed,
-                "steps": info["env_steps"], "max_steps": n_steps, "generator_version": GENERATOR_VERSION,
-                "target_score": target_score, "target_source": target_source, "sac": info,
-                "reference_scores": {"min": lo, "max": hi, "source": "D4RL (Fu et al. 2020)"},
-                "note": DISCLAIMER,
-            },
-        })
+        writer.update_metadata(
+            {
+                "algorithm_name": "torchrl SACLoss replay buffer (medium-replay)",
+                "description": f"{task} medium-replay: {DISCLAIMER}",
+                "ref_min_score": lo,
+                "ref_max_score": hi,
+                "cplan": {
+                    "recipe": f"{task}-medium-replay",
+                    "kind": "medium-replay",
+                    "env_id": env_id,
+                    "seed": seed,
+                    "steps": info["env_steps"],
+                    "max_steps": n_steps,
+                    "generator_version": GENERATOR_VERSION,
+                    "target_score": target_score,
+                    "target_source": target_source,
+                    "sac": info,
+                    "reference_scores": {"min": lo, "max": hi, "source": "D4RL (Fu et al. 2020)"},
+                    "note": DISCLAIMER,
+                },
+            }
+        )
     if checkpoint.exists():
         checkpoint.unlink()
     return dataset_id
