@@ -41,6 +41,11 @@ def hopper(**kwargs):
     return GymEnv("Hopper-v5", **kwargs)
 
 
+def _worker(make, policy):
+    """A ParallelEnv worker with its own transforms (the README's per-worker layout)."""
+    return TransformedEnv(make(), policy.make_env_transforms())
+
+
 class Recorder(nn.Module):
     """Wraps a network and records its inputs (a forward pre-hook on the raw network)."""
 
@@ -285,6 +290,53 @@ class TestTrajectoryPlanner:
         assert rollout["action"].shape == (2, 12, ACT)
         assert not rollout["next", "done"].any()
         assert len(calls) == 3 * planner.network_calls  # one plan every 4 steps (no episode ended in 12 steps)
+
+    @pytest.mark.parametrize("layout", ["serial", "parallel", "parallel-per-worker", "collector-per-worker"])
+    def test_open_loop_in_every_layout_with_partial_resets(self, layout):
+        """The cache of planned actions survives env.step wherever the transforms sit; resets re-plan at once."""
+        n, limits = 4, (7, 10)
+        planner = make_planner("cp", seed=0)
+        policy = planner.open_loop(n)
+        makers = [functools.partial(hopper, max_episode_steps=m) for m in limits]
+        if layout == "serial":
+            env = TransformedEnv(SerialEnv(2, makers), policy.make_env_transforms())
+        elif layout == "parallel":
+            env = TransformedEnv(ParallelEnv(2, makers, mp_start_method="fork"), policy.make_env_transforms())
+        else:
+            env = ParallelEnv(2, [functools.partial(_worker, m, policy) for m in makers], mp_start_method="fork")
+        try:
+            env.set_seed(0)
+            if layout.startswith("collector"):
+                collector = Collector(env, policy, frames_per_batch=2 * 14, total_frames=2 * 14)
+                rollout = next(iter(collector))
+                collector.shutdown()
+            else:
+                rollout = env.rollout(14, policy, break_when_any_done=False)
+        finally:
+            if not env.is_closed:
+                env.close()
+        assert rollout["action"].shape == (2, 14, ACT)
+        for i, limit in enumerate(limits):  # counts 1..n, restarted by every reset (each `limit` steps)
+            expected = [1 + (t % limit) % n for t in range(14)]
+            assert rollout["counter"][i, :, 0].tolist() == expected
+
+    def test_open_loop_actions_follow_the_plan(self):
+        """The n executed actions are h(s_k, s_k+1), h(s_k+1, s_k+2), ... along one plan, the first from the
+        observed state: the planner's action_steps as a constructor argument gives them directly."""
+        cfg, teacher, student, h, normalizer = make_parts()
+        history = TensorDict({"observation_history": torch.randn(2, (C + 1) * OBS)}, [2])
+        one = TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, seed=0)
+        many = TrajectoryPlanner.consistency(
+            student, h, normalizer, history_length=C, horizon=H, seed=0, action_steps=3, return_plan=True
+        )
+        out = many(history.clone())
+        assert out["action"].shape == (2, 3, ACT)
+        torch.testing.assert_close(out["action"][:, 0], one(history.clone())["action"])
+        plan = normalizer.normalize(out["plan"])
+        with torch.no_grad():
+            torch.testing.assert_close(out["action"][:, 1], h(plan[:, 1], plan[:, 2]).clamp(-1, 1))
+        with pytest.raises(ValueError, match="action_steps must be in"):
+            TrajectoryPlanner.consistency(student, h, normalizer, history_length=C, horizon=H, action_steps=H)
 
     def test_bad_input(self):
         planner = make_planner("cp")

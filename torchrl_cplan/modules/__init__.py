@@ -3,7 +3,7 @@
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
 from torchrl_cplan.modules.embeddings import FourierFeatures, GuidanceEmbedding, NoiseEmbedding, ReturnEmbedding
 from torchrl_cplan.modules.inverse_dynamics import InverseDynamics
-from torchrl_cplan.modules.planner import TrajectoryPlanner
+from torchrl_cplan.modules.planner import OpenLoopPlanner, TrajectoryPlanner
 from torchrl_cplan.modules.planner_samplers import ConsistencyPlanSampler, HeunPlanSampler
 from torchrl_cplan.modules.samplers import (
     consistency_sampler,
@@ -25,6 +25,7 @@ __all__ = [
     "NoiseEmbedding",
     "ReturnEmbedding",
     "TemporalUnet",
+    "OpenLoopPlanner",
     "TrajectoryPlanner",
     "consistency_sampler",
     "consistency_times",

@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.modules import MultiStepActorWrapper
 
 from torchrl_cplan._utils import check_finite, get_entry
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond
@@ -61,6 +62,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         goal_dims: which state dimensions the goal sets in the last plan row (default: the first ``goal_dim``);
             the other dimensions of that row are set to 0 in environment units (Diffuser's maze2d: zero velocity).
         return_plan: also write the plan.
+        action_steps: actions written per plan, ``[*B, action_steps, action_dim]`` along the plan when above 1 (for
+            :meth:`open_loop`, which sets it).
         guidance_check: what a guidance scale outside the student's distilled range (``denoiser.guidance_range``,
             e.g. ``(0, 1)``) does: ``"warn"`` (once), ``"raise"`` or ``"off"``. A NaN one always raises.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
@@ -102,11 +105,14 @@ class TrajectoryPlanner(TensorDictModuleBase):
         goal_key: NestedKey | None = None,
         goal_dims: Sequence[int] | None = None,
         return_plan: bool = False,
+        action_steps: int = 1,
         guidance_check: str = "warn",
         seed: int | None = None,
         device: torch.device | str | None = None,
     ):
         super().__init__()
+        if not 1 <= int(action_steps) <= horizon - 1:
+            raise ValueError(f"action_steps must be in [1, horizon - 1 = {horizon - 1}], found {action_steps}.")
         if guidance_check not in ("warn", "raise", "off"):
             raise ValueError(f"guidance_check must be 'warn', 'raise' or 'off', found {guidance_check!r}.")
         if horizon < 2 or history_length < 0:
@@ -135,6 +141,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
         self.goal_key = goal_key
         self.goal_dims = None if goal_dims is None else [int(d) for d in goal_dims]
         self.return_plan = bool(return_plan)
+        self.action_steps = int(action_steps)
         self.in_keys = [history_key] + ([goal_key] if goal_key is not None else [])
         self.out_keys = [action_key] + ([plan_key] if return_plan else [])
         self._seed = seed
@@ -253,19 +260,18 @@ class TrajectoryPlanner(TensorDictModuleBase):
             InitTracker(),
         )
 
-    def open_loop(self, n_steps: int):
-        """A ``MultiStepActorWrapper`` executing ``n_steps`` planned actions per plan, for a batched environment.
+    def open_loop(self, n_steps: int) -> "OpenLoopPlanner":
+        """An :class:`OpenLoopPlanner` executing ``n_steps`` planned actions per plan (shares this planner's networks).
 
         Actions ``a_{k+j} = h(s_{k+j}, s_{k+j+1})`` for ``j < n_steps`` along the plan (the first from the observed
-        state); the wrapper re-plans every ``n_steps`` steps and at every reset (``InitTracker``).
+        state); it re-plans every ``n_steps`` steps and at every reset (``InitTracker``). Build its environments with
+        *its* :meth:`OpenLoopPlanner.make_env_transforms`, which also carry the cached actions.
         """
-        from torchrl.modules import MultiStepActorWrapper
-
         if not 1 <= n_steps <= self.horizon - 1:
             raise ValueError(f"n_steps must be in [1, horizon - 1 = {self.horizon - 1}], found {n_steps}.")
-        planner = copy.copy(self)
-        planner._action_steps = int(n_steps)
-        return MultiStepActorWrapper(planner, n_steps=n_steps, action_keys=[self.action_key])
+        planner = copy.copy(self)  # the same modules, another number of actions per plan
+        planner.action_steps = int(n_steps)
+        return OpenLoopPlanner(planner)
 
     # ---------------------------------------------------------------- state
     @property
@@ -447,7 +453,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
 
     def _actions(self, current: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
         """``a_k = h(observed s_k, planned s_{k+1})``; open loop: ``[B, n, A]`` along the plan."""
-        n = getattr(self, "_action_steps", 1)
+        n = self.action_steps
         C = self.history_length
         if n == 1:
             return self.inverse_dynamics(current, plan[:, C + 1])
@@ -480,3 +486,40 @@ class TrajectoryPlanner(TensorDictModuleBase):
             f"sampler={self.sampler!r}, horizon={self.horizon}, history_length={self.history_length}, "
             f"target_return={self.target_return}, guidance_scale={self.guidance_scale}, goal_key={self.goal_key!r}"
         )
+
+
+class OpenLoopPlanner(MultiStepActorWrapper):
+    """TorchRL's ``MultiStepActorWrapper`` around a planner with ``action_steps > 1``: one plan per ``n_steps``
+    environment steps (or a reset), its actions replayed from a cache in the tensordict.
+
+    The cache (``action_orig [*B, n, action_dim]`` and ``counter [*B, 1]``) must survive ``env.step`` in every layout,
+    ``ParallelEnv`` with per-worker transforms included, where only keys in the environment's specs are carried:
+    :meth:`make_env_transforms` adds a ``TensorDictPrimer`` that declares them.
+
+    Example (per-worker transforms)::
+
+        policy = planner.open_loop(4)
+        env = ParallelEnv(4, lambda: TransformedEnv(GymEnv("Hopper-v5"), policy.make_env_transforms()))
+        rollout = env.rollout(1000, policy, break_when_any_done=False)
+    """
+
+    def __init__(self, planner: TrajectoryPlanner):
+        super().__init__(planner, n_steps=planner.action_steps, action_keys=[planner.action_key])
+
+    def make_env_transforms(self):
+        """The planner's transforms (``StepCounter``, ``CatFrames``, ``InitTracker``) and the cache's primer."""
+        from torchrl.data import Unbounded
+        from torchrl.envs.transforms import TensorDictPrimer
+
+        planner = self.actor
+        specs = {}
+        for key in self.out_keys:
+            if key in planner.out_keys:
+                continue
+            if key == self.counter_key:
+                specs[key] = Unbounded(shape=(1,), dtype=torch.int32)
+            else:
+                specs[key] = Unbounded(shape=(self.n_steps, planner.action_dim))
+        transforms = planner.make_env_transforms()
+        transforms.append(TensorDictPrimer(specs, expand_specs=True))
+        return transforms
