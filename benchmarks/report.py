@@ -1,7 +1,9 @@
 """The README's score table, rendered from ``benchmarks/results/scores.json`` (never typed by hand).
 
     python benchmarks/report.py                      # print the markdown table
-    python benchmarks/report.py --readme README.md   # rewrite the block between the scores-table markers
+    python benchmarks/report.py --readme docs/results.md   # rewrite the block between the scores-table markers
+    python benchmarks/report.py --scores benchmarks/results/scores_long.json --block scores-long-table \
+        --readme docs/results.md                               # the long preset's table, its own block
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
 episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The
@@ -21,6 +23,11 @@ from torchrl_cplan._io import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- scores-table:start -->", "<!-- scores-table:end -->"
+
+
+def markers(block: str = "scores-table") -> tuple[str, str]:
+    """The start and end markers of a table block in a markdown file."""
+    return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
 
 # The paper's Table 1 (DD, "Ours" = CP N = 2, BC) and Table 2 (Maze2D: Diffuser in the DD column, no BC given).
 PAPER = {
@@ -182,26 +189,28 @@ def table(payload: dict) -> str:
     return "\n".join(lines)
 
 
-def rewrite_readme(readme: Path, text: str) -> None:
+def rewrite_readme(readme: Path, text: str, block: str = "scores-table") -> None:
     """Replace the block between the markers, atomically (a temporary file, then a rename)."""
+    start, end = markers(block)
     body = readme.read_text()
-    if START not in body or END not in body or body.index(START) > body.index(END):
-        raise ValueError(f"{readme} has no {START} ... {END} block to rewrite")
-    new = body[: body.index(START) + len(START)] + "\n" + text + "\n" + body[body.index(END) :]
+    if start not in body or end not in body or body.index(start) > body.index(end):
+        raise ValueError(f"{readme} has no {start} ... {end} block to rewrite")
+    new = body[: body.index(start) + len(start)] + "\n" + text + "\n" + body[body.index(end) :]
     atomic_write(readme, lambda f: f.write(new))
 
 
 def main(argv=None) -> str:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scores", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
-    parser.add_argument("--readme", default=None, help="rewrite this README's scores-table block")
+    parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
+    parser.add_argument("--block", default="scores-table", help="the name in the block's markers")
     args = parser.parse_args(argv)
     path = Path(args.scores)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: run benchmarks/scores.py first")
     text = table(json.loads(path.read_text()))
     if args.readme:
-        rewrite_readme(Path(args.readme), text)
+        rewrite_readme(Path(args.readme), text, args.block)
     else:
         print(text)
     return text
