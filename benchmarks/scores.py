@@ -3,9 +3,11 @@
 For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage resumes or is skipped when done):
 
 1. the dataset (``cplan data make``; Table 4's size unless ``--data-steps``);
-2. the teacher with the cpu preset, in chunks of ``--eval-every`` steps up to ``--teacher-steps``; each chunk's
-   checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes`` episodes on ``--curve-seed``):
-   the score against training steps and wall time;
+2. the teacher with the cpu preset (or ``--teacher-args preset=long``), in chunks of ``--eval-every`` steps up to
+   ``--teacher-steps``; each chunk's checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes``
+   episodes on ``--curve-seed``): the score against training steps and wall time. With ``--until-plateau`` the
+   stage stops at the first chunk whose score rose by no more than the standard error of the rise (the step count
+   is then a cap), and so does step 3;
 3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
    default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
    the consistency planner at N = 2 on ``--student-curve-episodes`` episodes;
@@ -20,6 +22,10 @@ the D4RL files: the paper's numbers are for reference only.
 
     nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
     python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
+    python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0 --teacher-args preset=long \
+        --distill-args preset=long --until-plateau --teacher-steps 40000 --eval-every 10000 --curve-episodes 10 \
+        --distill-steps 8000 --episodes 50 --eval-envs 50 --work-dir runs/long \
+        --out benchmarks/results/scores_long.json                       # the long preset, to a plateau
     python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 \
         --distill-steps 500 --distill-eval-every 0                      # a short run, one student chunk
 """

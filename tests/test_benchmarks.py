@@ -367,3 +367,57 @@ def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
             ],
             None,
         )
+
+
+def test_train_throughput_smoke(tmp_path, monkeypatch):
+    """benchmarks/train_throughput.py on a tiny network and a synthetic dataset: every field, both stages."""
+    from torchrl_cplan.data._synthetic import write_synthetic_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("TORCHRL_CPLAN_CACHE", str(tmp_path / "cache"))
+    write_synthetic_minari("test/box-v0", [300, 200], obs_dim=3)
+    out = tmp_path / "tt.json"
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "train_throughput.py"),
+            "--tiny",
+            "--networks",
+            "cpu",
+            "--options",
+            "fp32",
+            "bf16",
+            "fused-adam",
+            "--batch-cpu",
+            "8",
+            "--rounds",
+            "2",
+            "--steps",
+            "1",
+            "--loss-steps",
+            "3",
+            "--dataset",
+            "test/box-v0",
+            "--threads",
+            "1",
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
+    assert [(e["stage"], e["option"]) for e in result["entries"]] == [
+        (stage, option) for stage in ("teacher", "distill") for option in ("fp32", "bf16", "fused-adam")
+    ]
+    for e in result["entries"]:
+        assert e["batch"] == 8 and len(e["rounds_steps_per_s"]) == 2 and e["samples_per_s"] > 0
+        assert e["first_steps_s"] > 0 and e["loss_steps"] == 3 and e["loss_after"] > 0
+        assert set(e["fp32_loss_by_seed"]) == {"0", "1"}
+    fp32 = [e for e in result["entries"] if e["option"] == "fp32"]
+    assert all(e["speedup_vs_fp32"] == 1.0 for e in fp32)
+    # the fp32 quality check from seed 0 is the same computation as the seed-0 spread entry: equal to the bit
+    assert all(e["loss_after"] == e["fp32_loss_by_seed"]["0"] for e in fp32)
