@@ -29,6 +29,7 @@ def markers(block: str = "scores-table") -> tuple[str, str]:
     """The start and end markers of a table block in a markdown file."""
     return f"<!-- {block}:start -->", f"<!-- {block}:end -->"
 
+
 # The paper's Table 1 (DD, "Ours" = CP N = 2, BC) and Table 2 (Maze2D: Diffuser in the DD column, no BC given).
 PAPER = {
     "hopper-medium-expert": {"dd": 111.8, "cp": 107.5, "bc": 52.5},
