@@ -58,6 +58,22 @@ def assert_equals_minari(data: OfflineDataset, dataset_id: str, goal_keys=()):
     assert steps["observation"].abs().sum() > 0  # the MinariExperienceReplay defect stored zeros
 
 
+def test_torchrl_minari_loader_still_loses_the_values(paths):
+    """Why the package keeps its own loader: TorchRL's MinariExperienceReplay (0.14.1 and 0.15.0 alike) fills its
+    data, then calls ``memmap_like``, which copies shapes only. If this fails, TorchRL keeps the values now: the
+    package could load through it instead (its regression test, ``assert_equals_minari``, says what must hold)."""
+    from torchrl.data.datasets import MinariExperienceReplay
+
+    write_synthetic_minari("test/box-v0", [30, 20], obs_dim=3)
+    theirs = MinariExperienceReplay(
+        "test/box-v0", batch_size=4, root=str(paths / "torchrl"), load_from_local_minari=True
+    )
+    stored = theirs[:]
+    assert stored["observation"].shape[-1] == 3 and stored["observation"].numel() > 0
+    assert stored["observation"].abs().sum() == 0 and stored["next", "reward"].abs().sum() == 0
+    assert load_dataset("test/box-v0").steps["observation"].abs().sum() > 0  # ours keeps them
+
+
 class TestLoadDataset:
     def test_values_equal_minari_and_cache(self, paths):
         write_synthetic_minari("test/box-v0", LENGTHS, TERMINATED, obs_dim=3, action_dim=2)
