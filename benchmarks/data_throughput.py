@@ -4,7 +4,7 @@
 
 Two synthetic 1M-step datasets (obs dim 11, action dim 3): 1,000 episodes of 1,000 steps (like hopper-expert) and
 50,000 episodes of 20 steps (many short episodes, the worst case for the converter). Windows: batch 512, H = 32,
-C = 8 (issue 4's target: 20k windows/s or more).
+C = 8 (the target: 20k windows/s or more, far above what a training step consumes).
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "examples"))
 from _common import header, write_json  # noqa: E402
 
-TASKS = {  # task -> default training seeds (issue 6: 3 seeds on hopper-medium-expert, 1 on the others)
+TASKS = {  # task -> default training seeds: 3 on hopper-medium-expert (the paper's Table 5 task), 1 on the others
     "hopper-medium-expert": [0, 1, 2],
     "hopper-medium": [0],
     "walker2d-medium-expert": [0],

@@ -1,7 +1,8 @@
 """An exponential moving average of a module's weights: the weights the planners sample with.
 
-Measured here (REFERENCES.md): sampling a CPU-trained teacher with its raw weights instead of an EMA of them lost
-about 17 normalised points on hopper, so every trainer keeps one and writes it into the checkpoint's sampling slots.
+On a CPU-trained hopper teacher (a 25-minute probe on this project's machines), sampling with the raw weights
+instead of an EMA of them lost about 17 normalised points, so every trainer keeps one and writes it into the
+checkpoint's sampling slots.
 """
 
 from __future__ import annotations
