@@ -17,9 +17,13 @@ import argparse
 import json
 import math
 import statistics
+import sys
 from pathlib import Path
 
-from torchrl_cplan._io import atomic_write
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from torchrl_cplan._io import atomic_write  # noqa: E402
+
+from scores import preset_of  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- scores-table:start -->", "<!-- scores-table:end -->"
@@ -169,15 +173,7 @@ def table(payload: dict) -> str:
             + " |"
         )
     episodes = sorted({e["episodes"] for e in entries})
-    presets = sorted(
-        {
-            next(
-                (a.split("=", 1)[1] for a in e.get("settings", {}).get("teacher_args", []) if a.startswith("preset=")),
-                "cpu",
-            )
-            for e in entries
-        }
-    )
+    presets = sorted({preset_of(e) for e in entries})
     lines.extend(seed_gaps(entries, tasks))
     lines.append("")
     lines.append(

@@ -413,6 +413,12 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     plt.close(fig)
 
 
+def preset_of(entry: dict) -> str:
+    """The preset an entry's teacher was trained with (``preset=`` in its teacher arguments, else ``cpu``)."""
+    args = entry.get("settings", {}).get("teacher_args", [])
+    return next((a.split("=", 1)[1] for a in args if a.startswith("preset=")), "cpu")
+
+
 def plot_training_curves(payload: dict, path: Path) -> None:
     """Score against training steps, per task and seed: the teacher's DD N = 20 and the student's CP N = 2."""
     import matplotlib
@@ -443,7 +449,7 @@ def plot_training_curves(payload: dict, path: Path) -> None:
                 capsize=3,
                 label=f"{task} seed {','.join(map(str, seeds))}",
             )
-        ax.set_xlabel(f"{xlabel} (cpu preset, batch 256)")
+        ax.set_xlabel(f"{xlabel} ({'/'.join(sorted({preset_of(e) for e in payload['entries']}))} preset)")
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("normalised score (separate evaluation seed)")
@@ -454,9 +460,10 @@ def plot_training_curves(payload: dict, path: Path) -> None:
 
 
 def plot_all(payload: dict, out: Path, figure_task: str) -> None:
-    """Every figure of the results file ``out``, beside it."""
-    plot_score_vs_steps(payload, figure_task, out.with_name("scores_vs_steps.png"))
-    plot_training_curves(payload, out.with_name("scores_vs_training_steps.png"))
+    """Every figure of the results file ``out``, beside it, named after it (``scores.json``: ``scores_vs_steps.png``
+    and ``scores_vs_training_steps.png``)."""
+    plot_score_vs_steps(payload, figure_task, out.with_name(f"{out.stem}_vs_steps.png"))
+    plot_training_curves(payload, out.with_name(f"{out.stem}_vs_training_steps.png"))
 
 
 def main(argv=None):
@@ -535,7 +542,7 @@ def main(argv=None):
             entries=[],
             note=(
                 "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
-                "cpu preset, trained on this machine"
+                "trained on this machine (each entry's settings name its preset)"
             ),
         )
         now = header("cpu")
