@@ -165,8 +165,13 @@ def measure(args, data, normalizer, stage: str, network: str, device: torch.devi
             row["loss_after"] = final_loss(
                 stage, cfg, row["option"], device, 0, args.loss_steps, windows, transitions, generator, teacher_state
             )
+        fp32_seed0 = next((r["loss_after"] for r in rows if r["option"] == "fp32"), None)
         seeds = [
-            final_loss(stage, cfg, "fp32", device, s, args.loss_steps, windows, transitions, generator, teacher_state)
+            fp32_seed0  # the same computation: not run twice
+            if s == 0 and fp32_seed0 is not None
+            else final_loss(
+                stage, cfg, "fp32", device, s, args.loss_steps, windows, transitions, generator, teacher_state
+            )
             for s in args.loss_seeds
         ]
         for row in rows:

@@ -419,5 +419,6 @@ def test_train_throughput_smoke(tmp_path, monkeypatch):
         assert set(e["fp32_loss_by_seed"]) == {"0", "1"}
     fp32 = [e for e in result["entries"] if e["option"] == "fp32"]
     assert all(e["speedup_vs_fp32"] == 1.0 for e in fp32)
-    # the fp32 quality check from seed 0 is the same computation as the seed-0 spread entry: equal to the bit
+    # the seeds reach different losses (the spread is measured, not zero), and seed 0 is the fp32 row's own run
+    assert all(e["fp32_loss_by_seed"]["0"] != e["fp32_loss_by_seed"]["1"] for e in fp32)
     assert all(e["loss_after"] == e["fp32_loss_by_seed"]["0"] for e in fp32)
