@@ -244,7 +244,7 @@ def read_minari_steps(data_path: Path, expected_obs_dim: int | None = None) -> t
             ("actions", action),
             ("rewards", ep["rewards"]),
         ]:
-            finite = np.isfinite(np.asarray(value, dtype=np.float64))
+            finite = np.isfinite(np.asarray(value))
             if not finite.all():
                 row = int(np.argwhere(~finite)[0][0])
                 raise ValueError(
