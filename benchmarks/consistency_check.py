@@ -23,14 +23,13 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT / "examples"))
 from _common import header, write_json  # noqa: E402
 
 
 @torch.no_grad()
 def teacher_trajectory(teacher, known, sigmas, noise, return_to_go, w):
     """The guided Heun trajectory ``[x_{t_N}, ..., x_{t_1}]`` over the descending ``sigmas``, history inpainted."""
-    from torchrl_cplan.modules.samplers import guided_denoise, inpaint_history
+    from torchrl_cplan.modules.sampling import guided_denoise, inpaint_history
 
     batch = noise.shape[0]
     x = inpaint_history(sigmas[0] * noise, known)
@@ -82,10 +81,8 @@ def main(argv=None) -> dict:
     torch.manual_seed(args.seed)
 
     from torchrl_cplan.checkpoint import build_student, build_teacher, load_checkpoint, load_state
-    from torchrl_cplan.data import Normalizer
+    from torchrl_cplan.data import Normalizer, load_checkpoint_dataset
     from torchrl_cplan.modules import ConsistencyPrecond, karras_sigmas
-
-    import utils
 
     ckpt = load_checkpoint(args.teacher, require=("model", "teacher", "normalizer", "dataset", "return_stats"))
     model = ckpt["model"]
@@ -94,10 +91,9 @@ def main(argv=None) -> dict:
     teacher.eval()
     normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
     ds, stats = ckpt["dataset"], ckpt["return_stats"]
-    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
+    data = load_checkpoint_dataset(ds)
     generator = torch.Generator().manual_seed(args.seed)
-    windows = utils.make_window_buffer(
-        data,
+    windows = data.windows(
         history_length=model["history_length"],
         horizon=model["horizon"],
         batch_size=args.batch,

@@ -35,7 +35,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT / "examples"))
 from _common import header, write_json  # noqa: E402
 
 
@@ -101,9 +100,8 @@ def main(argv=None) -> dict:
     from tensordict import TensorDict
 
     from torchrl_cplan.checkpoint import load_checkpoint
+    from torchrl_cplan.data import load_checkpoint_dataset
     from torchrl_cplan.modules import TrajectoryPlanner
-
-    import utils
 
     ds = load_checkpoint(specs[0][2], require=("dataset",))["dataset"]
     if ds.get("goal_key"):
@@ -121,7 +119,7 @@ def main(argv=None) -> dict:
     ]
     # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)
     idm, normalizer, C = planners[0].inverse_dynamics, planners[0].normalizer, planners[0].history_length
-    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
+    data = load_checkpoint_dataset(ds)
     gym_id = ds["env"]["gym_id"]
     sim = Simulator(gym_id, data.obs_dim, **ds["env"]["gym_kwargs"])
 
@@ -200,10 +198,9 @@ def main(argv=None) -> dict:
 def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
     """The planner acting from reset: per-step error of the reached next state against the planned one, and the
     forward velocity planned and reached (means over the episodes still in their first episode)."""
-    import utils
-    from evaluate import first_episode_mask
+    from torchrl_cplan.envs import eval_env, first_episode_mask
 
-    with utils.eval_env(dataset, planner, num_envs=args.rollout_envs) as env, torch.no_grad():
+    with eval_env(dataset, planner, num_envs=args.rollout_envs) as env, torch.no_grad():
         env.set_seed(args.rollout_seed)
         rollout = env.rollout(args.rollout_steps, planner, break_when_any_done=False)
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]

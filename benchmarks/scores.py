@@ -3,7 +3,7 @@
 For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage resumes or is skipped when done):
 
 1. the dataset (``cplan data make``; Table 4's size unless ``--data-steps``);
-2. the teacher with the cpu preset (or ``--teacher-args preset=long``), in chunks of ``--eval-every`` steps up to
+2. the teacher with the cpu preset (or ``--preset long``), in chunks of ``--eval-every`` steps up to
    ``--teacher-steps``; each chunk's checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes``
    episodes on ``--curve-seed``): the score against training steps and wall time. With ``--until-plateau`` the
    stage stops at the first chunk whose score rose by no more than the standard error of the rise (the step count
@@ -22,8 +22,8 @@ the D4RL files: the paper's numbers are for reference only.
 
     nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
     python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
-    python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0 --teacher-args preset=long \
-        --distill-args preset=long --until-plateau --teacher-steps 40000 --eval-every 10000 --curve-episodes 10 \
+    python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0 --preset long \
+        --until-plateau --teacher-steps 40000 --eval-every 10000 --curve-episodes 10 \
         --distill-steps 8000 --episodes 50 --eval-envs 50 --work-dir runs/long \
         --out benchmarks/results/scores_long.json                       # the long preset, to a plateau
     python benchmarks/scores.py --tasks pointmaze-umaze --teacher-steps 2000 --eval-every 1000 \
@@ -44,7 +44,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT / "examples"))
 from _common import header, write_json  # noqa: E402
 
 TASKS = {  # task -> default training seeds: 3 on hopper-medium-expert (the paper's Table 5 task), 1 on the others
@@ -167,6 +166,20 @@ def train_in_chunks(
     return [c for c in curve if c["step"] <= total and c["step"] % every == 0]
 
 
+def student_root(work: Path, teacher_checkpoint: Path, teacher_step: int) -> Path:
+    """Where the student of ``teacher_checkpoint`` (and its curve and evaluations) lives: ``work/from_teacher_step<k>``,
+    so that a longer teacher run whose best checkpoint moves distils a new student instead of resuming the old one;
+    ``work`` itself for a run laid out before that, when its student came from the same teacher."""
+    from torchrl_cplan.checkpoint import load_checkpoint
+
+    legacy = work / "distill" / "checkpoint.pt"
+    if legacy.is_file():
+        source = load_checkpoint(legacy, require=("dataset",))["dataset"].get("teacher_checkpoint")
+        if source is not None and Path(source).resolve() == teacher_checkpoint.resolve():
+            return work
+    return work / f"from_teacher_step{teacher_step}"
+
+
 def _score(results: list[dict], seed: int) -> dict:
     r = results[0]
     return {
@@ -189,23 +202,23 @@ def behaviour_cloning(
 ) -> dict:
     import numpy as np
     import torch
-    from torchrl.envs.transforms import Compose
 
     from torchrl_cplan.checkpoint import load_checkpoint
-    from torchrl_cplan.data import Normalizer, normalized_score
+    from torchrl_cplan.data import Normalizer, load_checkpoint_dataset, normalized_score
+    from torchrl_cplan.envs import eval_env, first_episode_returns
+    from torchrl_cplan.envs import max_episode_steps as registered_max_steps
 
-    import evaluate as evaluate_example
-    import utils
     from bc import train_bc
 
-    if out.is_file():
-        return json.loads(out.read_text())
+    cached = json.loads(out.read_text()) if out.is_file() else None
+    if cached is not None and cached.get("steps_trained") == steps and cached.get("episodes") == episodes:
+        return cached  # (trained for as many steps as the best teacher: a new best trains it again)
     torch.manual_seed(seed)
     ckpt = load_checkpoint(checkpoint, require=("dataset", "normalizer"))
     ds = ckpt["dataset"]
-    data = utils.make_offline_data(ds["id"], ds.get("goal_key"), ds.get("datasets_root"))
+    data = load_checkpoint_dataset(ds)
     normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
-    obs_dim, action_dim = data.steps["observation"].shape[-1], data.steps["action"].shape[-1]
+    obs_dim, action_dim = data.obs_dim, data.action_dim
     policy = train_bc(
         data.transitions(batch_size=256, normalizer=normalizer, generator=torch.Generator().manual_seed(seed)),
         normalizer,
@@ -214,23 +227,15 @@ def behaviour_cloning(
         steps=steps,
         progress=sys.stderr.isatty(),
     )
-
-    class _Shim:  # what make_eval_env asks of a policy: the state size and the transforms it needs
-        def __init__(self, dim):
-            self.obs_dim = dim
-
-        def make_env_transforms(self):
-            return Compose()
-
-    max_steps = int(max_episode_steps or evaluate_example._registered_max_steps(ds))
+    max_steps = int(max_episode_steps or registered_max_steps(ds))
     returns, start = [], time.perf_counter()
     num_envs = min(episodes, num_envs)
-    with utils.eval_env(ds, _Shim(obs_dim), num_envs=num_envs, max_episode_steps=max_episode_steps) as env:
+    with eval_env(ds, num_envs=num_envs, max_episode_steps=max_episode_steps) as env:
         env.set_seed(seed)
         while len(returns) < episodes:
             with torch.no_grad():
                 rollout = env.rollout(max_steps, policy, break_when_any_done=False)
-            returns.extend(np.atleast_1d(evaluate_example.first_episode_returns(rollout)[0]).tolist())
+            returns.extend(np.atleast_1d(first_episode_returns(rollout)[0]).tolist())
     returns = np.asarray(returns[:episodes])
     scores = np.asarray(normalized_score(ds["task"], returns))
     result = {
@@ -264,7 +269,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     teacher = work / "teacher" / "checkpoint.pt"
     curve = train_in_chunks(
         "teacher",
-        [sys.executable, "examples/train_teacher.py", *data, *common, f"run_dir={teacher.parent}", *args.teacher_args],
+        [*stage_command("train_teacher", args.preset), *data, *common, f"run_dir={teacher.parent}", *args.teacher_args],
         teacher,
         args.eval_every,
         args.teacher_steps,
@@ -281,12 +286,12 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
 
     # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
-    student = work / "distill" / "checkpoint.pt"
+    root = student_root(work, best_ckpt, best["step"])
+    student = root / "distill" / "checkpoint.pt"
     distill_curve = train_in_chunks(
         "student",
         [
-            sys.executable,
-            "examples/distill.py",
+            *stage_command("distill", args.preset),
             f"teacher_checkpoint={best_ckpt}",
             *common,
             f"run_dir={student.parent}",
@@ -296,10 +301,10 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         student,
         args.distill_eval_every or args.distill_steps,
         args.distill_steps,
-        work / "distill_curve.json",
+        root / "distill_curve.json",
         lambda kept, k: _score(
             evaluate(
-                kept, work / f"distill_curve_step{k}", args, [2], [], args.student_curve_episodes, log, args.curve_seed
+                kept, root / f"distill_curve_step{k}", args, [2], [], args.student_curve_episodes, log, args.curve_seed
             ),
             args.curve_seed,
         ),
@@ -313,8 +318,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
     results = evaluate(best_ckpt, work / f"eval_dd_step{best['step']}", args, [], dd_steps, args.episodes, log)
     results += evaluate(
-        work / "distill" / f"step{best_student['step']}.pt",
-        work / f"eval_cp_step{best_student['step']}",
+        root / "distill" / f"step{best_student['step']}.pt",
+        root / f"eval_cp_step{best_student['step']}",
         args,
         cp_steps,
         [],
@@ -413,10 +418,25 @@ def plot_score_vs_steps(payload: dict, task: str, path: Path) -> None:
     plt.close(fig)
 
 
+def stage_command(script: str, preset: str) -> list[str]:
+    """The command of one example stage with the flat config of ``preset`` (``examples/config/<script>[_<preset>]``)."""
+    name = script if preset == "cpu" else f"{script}_{preset}"
+    return [sys.executable, f"examples/{script}.py", "--config-name", name]
+
+
+def split_preset(overrides: list[str]) -> tuple[str | None, list[str]]:
+    """``preset=X`` among hydra overrides (how presets were chosen before each got its own config file) and the rest."""
+    presets = [o.split("=", 1)[1] for o in overrides if o.startswith("preset=")]
+    return (presets[-1] if presets else None), [o for o in overrides if not o.startswith("preset=")]
+
+
 def preset_of(entry: dict) -> str:
-    """The preset an entry's teacher was trained with (``preset=`` in its teacher arguments, else ``cpu``)."""
-    args = entry.get("settings", {}).get("teacher_args", [])
-    return next((a.split("=", 1)[1] for a in args if a.startswith("preset=")), "cpu")
+    """The preset an entry's teacher was trained with (``settings.preset``, else ``preset=`` in its teacher
+    arguments as older entries recorded it, else ``cpu``)."""
+    settings = entry.get("settings", {})
+    if settings.get("preset"):
+        return settings["preset"]
+    return split_preset(settings.get("teacher_args", []))[0] or "cpu"
 
 
 def plot_training_curves(payload: dict, path: Path) -> None:
@@ -505,6 +525,12 @@ def main(argv=None):
     parser.add_argument("--figure-task", default="hopper-medium-expert", help="task evaluated over every N (Figure 2)")
     parser.add_argument("--figure-cp-steps", nargs="+", type=int, default=[1, 2, 4, 8])
     parser.add_argument("--figure-dd-steps", nargs="+", type=int, default=[1, 2, 5, 10, 20])
+    parser.add_argument(
+        "--preset",
+        default="cpu",
+        choices=["cpu", "long", "paper"],
+        help="the stages' configs (examples/config/<stage>[_<preset>].yaml)",
+    )
     parser.add_argument("--teacher-args", nargs="*", default=[], help="extra hydra overrides of train_teacher.py")
     parser.add_argument(
         "--distill-distance",
@@ -523,6 +549,13 @@ def main(argv=None):
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
     parser.add_argument("--replot", action="store_true", help="only redraw the figures from the results file")
     args = parser.parse_args(argv)
+    for name in ("teacher_args", "distill_args"):  # ``preset=X`` (the old way) means --preset X
+        preset, rest = split_preset(getattr(args, name))
+        if preset is not None and preset != args.preset:
+            if args.preset != "cpu":
+                parser.error(f"--preset {args.preset} and {preset!r} in --{name.replace('_', '-')} disagree")
+            args.preset = preset
+        setattr(args, name, rest)
     out = Path(args.out)
     if args.replot:
         if not out.is_file():
@@ -551,6 +584,7 @@ def main(argv=None):
         settings = {
             k: getattr(args, k)
             for k in (
+                "preset",
                 "teacher_steps",
                 "eval_every",
                 "distill_steps",

@@ -39,13 +39,18 @@ from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, mode
 from torchrl_cplan.data import load_dataset  # noqa: E402
 from torchrl_cplan.modules import ConsistencyPrecond  # noqa: E402
 from torchrl_cplan.objectives import EDMLoss, GuidedConsistencyDistillationLoss, InverseDynamicsLoss  # noqa: E402
-from torchrl_cplan.trainers import ExponentialMovingAverage  # noqa: E402
+from torchrl_cplan.training import ExponentialMovingAverage, warmup_schedule  # noqa: E402
 
 from _common import header, write_json  # noqa: E402
 
 NETWORKS = {"cpu": {"dim": 32, "dim_mults": (1, 2, 4)}, "paper": {"dim": 128, "dim_mults": (1, 4, 8)}}
 OPTIONS = ("fp32", "bf16", "compile", "bf16+compile", "fused-adam")
 HISTORY, HORIZON = 8, 32
+# The optimiser of each stage as the cpu and long presets run it (examples/config/stage_preset/*_long.yaml).
+STAGE_OPTIM = {
+    "teacher": {"lr": 1e-3, "warmup_steps": 200, "ema_decay": 0.995},
+    "distill": {"lr": 1e-4, "warmup_steps": 100, "ema_decay": 0.99},
+}
 
 
 class Stage:
@@ -77,8 +82,10 @@ class Stage:
                 student.model.compile()
                 teacher.model.compile()
         self.params = params
-        self.optimizer = torch.optim.Adam(params, lr=1e-4, fused=True if option == "fused-adam" else None)
-        self.emas = [ExponentialMovingAverage(net, 0.995) for net in self.trained]
+        optim = STAGE_OPTIM[stage]
+        self.optimizer = torch.optim.Adam(params, lr=optim["lr"], fused=True if option == "fused-adam" else None)
+        self.scheduler = warmup_schedule(self.optimizer, optim["warmup_steps"])
+        self.emas = [ExponentialMovingAverage(net, optim["ema_decay"]) for net in self.trained]
 
     def step(self, batch) -> float:
         windows, transitions = batch
@@ -91,6 +98,7 @@ class Stage:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, 1.0)
         self.optimizer.step()
+        self.scheduler.step()
         if self.stage == "distill":
             self.target_updater.step()
         for ema, net in zip(self.emas, self.trained):
@@ -246,7 +254,7 @@ def main(argv=None):
         header(
             str(device),
             seeds=[0, *args.loss_seeds],
-            settings=settings,
+            settings={**settings, "optim": STAGE_OPTIM},
             entries=entries,
             torch_threads=torch.get_num_threads(),
         ),

@@ -11,7 +11,7 @@ The checkpoint keeps the stage-1 sections (``model``, ``normalizer``, ``return_s
 
 Examples:
     python examples/distill.py teacher_checkpoint=runs/teacher/X/checkpoint.pt
-    python examples/distill.py teacher_checkpoint=... preset=paper logger=wandb
+    python examples/distill.py --config-name distill_paper teacher_checkpoint=... logger=wandb
     torchrun --nproc_per_node 2 examples/distill.py teacher_checkpoint=... device=cpu
 """
 
@@ -29,8 +29,7 @@ from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
-from torchrl_cplan.progress import progress_bar
-from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
+from torchrl_cplan.training import ExponentialMovingAverage, autocast, gradient_steps, optimizer_step, restore_rng_state
 
 import utils
 
@@ -60,8 +59,7 @@ def train(cfg: DictConfig) -> str:
     normalizer = Normalizer.from_state_dict(source["normalizer"])
     stats = source["return_stats"]
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
-    windows = utils.make_window_buffer(
-        data,
+    windows = data.windows(
         history_length=model["history_length"],
         horizon=model["horizon"],
         batch_size=utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx),
@@ -109,7 +107,7 @@ def train(cfg: DictConfig) -> str:
     logger = utils.make_logger(cfg, ctx, logger_state, resume_step=step if resume is not None else None)
     generators = {"replay_buffer": generator}
 
-    def payload() -> dict:
+    def payload(step: int) -> dict:
         return {
             **{key: source[key] for key in ("model", "normalizer", "return_stats", "teacher", "inverse_dynamics")},
             "student": ema.module.state_dict(),
@@ -133,49 +131,34 @@ def train(cfg: DictConfig) -> str:
 
     if resume is not None:
         restore_rng_state(resume["training"]["rng"], generators)
-    params = [p for p in loss_module.parameters() if p.requires_grad]
-    throughput = utils.Throughput(step)
-    bar = progress_bar(
-        total=cfg.train.steps,
-        initial=step,
+
+    def update() -> dict:
+        with autocast(ctx.device, cfg.train.amp):
+            out = loss_fn(windows.sample())
+        grad_norm = optimizer_step(out["loss_consistency"], optimizer, scheduler, cfg.optim.grad_clip)
+        target_updater.step()
+        ema.update(student)
+        return {
+            **{f"train/{k}": v for k, v in out.detach().items()},
+            "train/grad_norm": grad_norm,
+            "train/lr": scheduler.get_last_lr()[0],
+        }
+
+    step, interrupted = gradient_steps(
+        update,
+        step=step,
+        total_steps=cfg.train.steps,
+        log_every=cfg.logger.log_every,
+        checkpoint_every=cfg.train.checkpoint_every,
+        on_log=lambda step, metrics: utils.log_metrics(logger, metrics, step),
+        on_checkpoint=lambda step: utils.write_checkpoint(cfg.checkpoint.path, payload(step), ctx),
         desc="distill",
-        unit="step",
-        disable=not (ctx.is_main and cfg.logger.progress),
-        dynamic_ncols=True,
+        progress=ctx.is_main and cfg.logger.progress,
+        postfix=("train/loss_consistency",),
     )
-    with utils.StopOnSignal() as stop:
-        while step < cfg.train.steps and not stop.requested:
-            batch = windows.sample()
-            with utils.autocast(ctx.device, cfg.train.amp):
-                out = loss_fn(batch)
-            loss = out["loss_consistency"]
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = utils.grad_norm_clip(params, cfg.optim.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            target_updater.step()
-            ema.update(student)
-            step += 1
-            bar.update(1)
-            if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
-                bar.set_postfix(loss=f"{loss.item():.5f}")
-                utils.log_metrics(
-                    logger,
-                    {
-                        **{f"train/{k}": v for k, v in out.detach().items()},
-                        "train/grad_norm": grad_norm.item(),
-                        "train/lr": scheduler.get_last_lr()[0],
-                        "time/steps_per_second": throughput(step),
-                    },
-                    step,
-                )
-            if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
-                utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
-    bar.close()
-    del loss_fn  # DDP's reducer holds the process group: free it before finish() destroys the group
+    loss_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group
     gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)
-    return utils.finish(cfg, payload(), student, ctx, interrupted=stop.requested, step=step)
+    return utils.finish(cfg, payload(step), student, ctx, interrupted=interrupted, step=step)
 
 
 @hydra.main(config_path="config", config_name="distill", version_base=None)

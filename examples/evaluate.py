@@ -30,6 +30,7 @@ from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.data.generation.maze import private_maze_files
+from torchrl_cplan.envs import eval_env, first_episode_returns, max_episode_steps
 from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.provenance import results_header, write_json
 
@@ -50,18 +51,6 @@ class TimedPolicy:
         return out
 
 
-def first_episode_mask(rollout) -> torch.Tensor:
-    """``[E, T]`` bool: the steps of ``[E, T]`` rollouts up to and including each environment's first ``done``."""
-    done = rollout["next", "done"].squeeze(-1).long()
-    return (done.cumsum(-1) - done) == 0
-
-
-def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
-    """Return and success (any positive reward) of the first episode of each environment of ``[E, T]`` rollouts."""
-    first = rollout["next", "reward"].squeeze(-1) * first_episode_mask(rollout)
-    return first.sum(-1).double().numpy(), (first > 0).any(-1).numpy()
-
-
 def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: int, device) -> dict:
     """One (method, N) point over all seeds and episodes."""
     ev = cfg.eval
@@ -74,15 +63,16 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         guidance_scale=float(cfg.planner.guidance_scale),
         target_return=float(cfg.planner.target_return),
         return_plan=bool(ev.draw_plans),
+        compile=cfg.planner.get("compile", False),  # true, or a dict of torch.compile kwargs
         **sampler_options,
     )
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
-    max_steps = int(ev.max_episode_steps or _registered_max_steps(checkpoint["dataset"]))
+    max_steps = int(ev.max_episode_steps or max_episode_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)
     returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
     rounds = math.ceil(int(ev.episodes) / num_envs)
     with (
-        utils.eval_env(
+        eval_env(
             checkpoint["dataset"],
             planner,
             num_envs=num_envs,
@@ -144,17 +134,6 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "env_steps_per_second": env_steps / max(env_time, 1e-9),
         "_plans": plans,
     }
-
-
-def _registered_max_steps(dataset: dict) -> int:
-    import gymnasium as gym
-
-    gym_id = dataset["env"]["gym_id"]
-    if gym_id.startswith("PointMaze"):
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
-    return int(gym.spec(gym_id).max_episode_steps)
 
 
 def points(cfg: DictConfig, checkpoint: dict) -> list[tuple[str, int]]:

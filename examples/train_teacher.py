@@ -3,7 +3,9 @@
 The loop is an explicit gradient-step loop, as in TorchRL's offline sota-implementations (IQL, Decision
 Transformer): TorchRL's ``Trainer`` is organised around a data collector and its batches, while offline training
 samples two replay buffers (windows for the denoiser, transitions for the inverse dynamics) at every step, keeps an
-EMA of the weights and must resume exactly; a dozen explicit lines say all of that more plainly than hooks.
+EMA of the weights and must resume exactly. ``update()`` below is one step;
+:func:`torchrl_cplan.training.gradient_steps` (shared with distillation) runs it with the progress bar, the logging
+and checkpoint cadence and a clean stop on Ctrl-C.
 
 Every step: one window batch and one transition batch from the same seeded generator, ``loss_edm +
 inverse_dynamics_weight * loss_inverse_dynamics`` (one Adam optimiser over both networks), gradient clipping, a
@@ -13,7 +15,7 @@ to resume bit for bit in ``training``.
 
 Examples:
     python examples/train_teacher.py                                  # cpu preset, PointMaze U-Maze
-    python examples/train_teacher.py preset=paper env=hopper-medium-expert logger=wandb
+    python examples/train_teacher.py --config-name train_teacher_paper env=hopper-medium-expert logger=wandb
     torchrun --nproc_per_node 2 examples/train_teacher.py device=cpu  # DistributedDataParallel (gloo)
     python examples/train_teacher.py run_dir=runs/teacher/X checkpoint.resume=true
 """
@@ -29,9 +31,8 @@ from torch.nn.parallel import DistributedDataParallel
 
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
 from torchrl_cplan.data import Normalizer
-from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss
-from torchrl_cplan.progress import progress_bar
-from torchrl_cplan.trainers import ExponentialMovingAverage, restore_rng_state
+from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss, TeacherObjective
+from torchrl_cplan.training import ExponentialMovingAverage, autocast, gradient_steps, optimizer_step, restore_rng_state
 
 import utils
 
@@ -58,8 +59,7 @@ def train(cfg: DictConfig) -> str:
     rb_cfg = cfg.replay_buffer
     batch_size = utils.per_rank_batch(rb_cfg.batch_size, ctx)
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
-    windows = utils.make_window_buffer(
-        data,
+    windows = data.windows(
         history_length=rb_cfg.history_length,
         horizon=rb_cfg.horizon,
         batch_size=batch_size,
@@ -73,7 +73,7 @@ def train(cfg: DictConfig) -> str:
 
     teacher = build_teacher(model).to(ctx.device)
     inverse_dynamics = build_inverse_dynamics(model).to(ctx.device)
-    objective = utils.TeacherObjective(
+    objective = TeacherObjective(
         EDMLoss(
             teacher,
             history_length=rb_cfg.history_length,
@@ -107,7 +107,7 @@ def train(cfg: DictConfig) -> str:
     logger = utils.make_logger(cfg, ctx, logger_state, resume_step=step if resume is not None else None)
     generators = {"replay_buffer": generator}
 
-    def payload() -> dict:
+    def payload(step: int) -> dict:
         return {
             "model": model,
             "normalizer": normalizer.state_dict(),
@@ -132,49 +132,36 @@ def train(cfg: DictConfig) -> str:
 
     if resume is not None:  # last: everything above may draw random numbers
         restore_rng_state(resume["training"]["rng"], generators)
-    params = list(objective.parameters())
-    throughput = utils.Throughput(step)
-    bar = progress_bar(
-        total=cfg.train.steps,
-        initial=step,
+
+    def update() -> dict:
+        batch, trans = windows.sample(), transitions.sample()
+        with autocast(ctx.device, cfg.train.amp):
+            loss, metrics = model_fn(batch, trans)
+        grad_norm = optimizer_step(loss, optimizer, scheduler, cfg.optim.grad_clip)
+        for name, net in (("teacher", teacher), ("inverse_dynamics", inverse_dynamics)):
+            emas[name].update(net)
+        return {
+            **{f"train/{k}": v for k, v in metrics.items()},
+            "train/loss": loss.detach(),
+            "train/grad_norm": grad_norm,
+            "train/lr": scheduler.get_last_lr()[0],
+        }
+
+    step, interrupted = gradient_steps(
+        update,
+        step=step,
+        total_steps=cfg.train.steps,
+        log_every=cfg.logger.log_every,
+        checkpoint_every=cfg.train.checkpoint_every,
+        on_log=lambda step, metrics: utils.log_metrics(logger, metrics, step),
+        on_checkpoint=lambda step: utils.write_checkpoint(cfg.checkpoint.path, payload(step), ctx),
         desc="teacher",
-        unit="step",
-        disable=not (ctx.is_main and cfg.logger.progress),
-        dynamic_ncols=True,
+        progress=ctx.is_main and cfg.logger.progress,
+        postfix=("train/loss", "train/loss_edm"),
     )
-    with utils.StopOnSignal() as stop:
-        while step < cfg.train.steps and not stop.requested:
-            batch, trans = windows.sample(), transitions.sample()
-            with utils.autocast(ctx.device, cfg.train.amp):
-                loss, metrics = model_fn(batch, trans)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = utils.grad_norm_clip(params, cfg.optim.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            for name, net in (("teacher", teacher), ("inverse_dynamics", inverse_dynamics)):
-                emas[name].update(net)
-            step += 1
-            bar.update(1)
-            if step % cfg.logger.log_every == 0 or step == cfg.train.steps:
-                bar.set_postfix(loss=f"{loss.item():.4f}", edm=f"{metrics['loss_edm'].item():.4f}")
-                utils.log_metrics(
-                    logger,
-                    {
-                        **{f"train/{k}": v for k, v in metrics.items()},
-                        "train/loss": loss.item(),
-                        "train/grad_norm": grad_norm.item(),
-                        "train/lr": scheduler.get_last_lr()[0],
-                        "time/steps_per_second": throughput(step),
-                    },
-                    step,
-                )
-            if step % cfg.train.checkpoint_every == 0 and step < cfg.train.steps:
-                utils.write_checkpoint(cfg.checkpoint.path, payload(), ctx)
-    bar.close()
-    del model_fn  # DDP's reducer holds the process group: free it before finish() destroys the group
+    model_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group
     gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)
-    return utils.finish(cfg, payload(), objective, ctx, interrupted=stop.requested, step=step)
+    return utils.finish(cfg, payload(step), objective, ctx, interrupted=interrupted, step=step)
 
 
 @hydra.main(config_path="config", config_name="train_teacher", version_base=None)

@@ -32,6 +32,10 @@ def test_latency_script_writes_its_fields(tmp_path):
             "0",
             "--threads",
             "1",
+            # compiled rows beside the eager ones; aot_eager traces them (dynamo + AOTAutograd) without a C++ build
+            "--compile",
+            "--compile-backend",
+            "aot_eager",
             "--out",
             str(out),
         ],
@@ -42,11 +46,21 @@ def test_latency_script_writes_its_fields(tmp_path):
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds"} <= set(result)
     for entry in result["entries"]:
-        assert {"planner", "steps", "batch", "network", "ms_per_action", "forward_ms"} <= set(entry)
+        assert {"planner", "steps", "batch", "network", "variant", "ms_per_action", "forward_ms"} <= set(entry)
         assert entry["ms_per_action"] > 0
-    assert {(e["planner"], e["steps"]) for e in result["entries"]} == {("dd", 1), ("dd", 20), ("cp", 1), ("cp", 2)}
+        assert ("compile_s" in entry) == (entry["variant"] == "compiled")
+    runs = {("dd", 1), ("dd", 20), ("cp", 1), ("cp", 2)}
+    for variant in ("eager", "compiled"):  # both planners, every N, in each variant (no export by default)
+        assert {(e["planner"], e["steps"]) for e in result["entries"] if e["variant"] == variant} == runs
+    assert {e["variant"] for e in result["entries"]} == {"eager", "compiled"}
+    # the compiled plain forwards are the compiled rows' limit, their first-call compile time recorded
+    forwards = {f["variant"]: f for f in result["forwards"]}
+    assert forwards["compiled"]["compile_s"] > 0 and forwards["eager"]["compile_s"] is None
+    compiled = [e for e in result["entries"] if e["variant"] == "compiled"]
+    assert all(e["forward_ms"] == forwards["compiled"]["forward_ms"] for e in compiled)
     assert result["speedup_cp2_vs_dd20"]["cpu/batch1"] > 1
-    assert result["cp2_over_limit"]["cpu/batch1"] > 0
+    assert result["speedup_cp2_vs_dd20_compiled"]["cpu/batch1"] > 1
+    assert result["cp2_over_limit"]["cpu/batch1"] > 0 and result["cp2_over_limit_compiled"]["cpu/batch1"] > 0
     assert out.with_suffix(".png").exists()
 
 
@@ -236,6 +250,11 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["settings"] == result["settings"]
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
+    best = result["entries"][0]["teacher_steps"]
+    assert {p.name for p in (run_dir / f"from_teacher_step{best}" / "distill").glob("step*.pt")} == {
+        "step2.pt",
+        "step4.pt",
+    }  # the student lives beside the teacher checkpoint it was distilled from
     assert (out.with_name("scores_vs_steps.png")).is_file() and (
         out.with_name("scores_vs_training_steps.png")
     ).is_file()
@@ -422,3 +441,31 @@ def test_train_throughput_smoke(tmp_path, monkeypatch):
     # the seeds reach different losses (the spread is measured, not zero), and seed 0 is the fp32 row's own run
     assert all(e["fp32_loss_by_seed"]["0"] != e["fp32_loss_by_seed"]["1"] for e in fp32)
     assert all(e["loss_after"] == e["fp32_loss_by_seed"]["0"] for e in fp32)
+
+
+def test_presets_select_flat_configs_and_old_overrides_still_work():
+    scores = _load("scores")
+
+    assert scores.stage_command("train_teacher", "cpu")[-2:] == ["--config-name", "train_teacher"]
+    assert scores.stage_command("distill", "long")[-2:] == ["--config-name", "distill_long"]
+    for stage in ("train_teacher", "distill", "evaluate"):
+        for preset in ("cpu", "long", "paper"):
+            assert (ROOT / "examples" / "config" / f"{scores.stage_command(stage, preset)[-1]}.yaml").is_file()
+    assert scores.split_preset(["preset=long", "train.amp=true"]) == ("long", ["train.amp=true"])
+    assert scores.split_preset(["train.amp=true"]) == (None, ["train.amp=true"])
+    assert scores.preset_of({"settings": {"teacher_args": ["preset=long"]}}) == "long"  # entries written before
+    assert scores.preset_of({"settings": {"preset": "paper", "teacher_args": []}}) == "paper"
+    assert scores.preset_of({"settings": {}}) == "cpu"
+
+
+def test_student_root_follows_the_teacher_checkpoint(tmp_path):
+    scores = _load("scores")
+
+    from torchrl_cplan.checkpoint import save_checkpoint
+
+    teacher = tmp_path / "teacher" / "step20.pt"
+    assert scores.student_root(tmp_path, teacher, 20) == tmp_path / "from_teacher_step20"
+    save_checkpoint(tmp_path / "distill" / "checkpoint.pt", {"dataset": {"teacher_checkpoint": str(teacher)}})
+    assert scores.student_root(tmp_path, teacher, 20) == tmp_path  # a run laid out before: its student is reused
+    other = tmp_path / "teacher" / "step30.pt"
+    assert scores.student_root(tmp_path, other, 30) == tmp_path / "from_teacher_step30"  # a new best: a new student

@@ -247,8 +247,7 @@ class TestEvaluate:
     def test_eval_env_closes_and_restores_threads(self, teacher_checkpoint):
         from torchrl_cplan import TrajectoryPlanner
         from torchrl_cplan.checkpoint import load_checkpoint
-
-        import utils
+        from torchrl_cplan.envs import eval_env
 
         planner = TrajectoryPlanner.from_checkpoint(teacher_checkpoint, method="dd", num_steps=2)
         dataset = load_checkpoint(teacher_checkpoint)["dataset"]
@@ -256,12 +255,12 @@ class TestEvaluate:
         try:
             torch.set_num_threads(1)
             with pytest.raises(RuntimeError, match="inside"):
-                with utils.eval_env(dataset, planner, num_envs=2) as env:
+                with eval_env(dataset, planner, num_envs=2) as env:
                     env.reset()  # starts the batched env's workers
                     assert env.batch_size == (2,) and not env.is_closed
                     raise RuntimeError("inside")
             assert env.is_closed and torch.get_num_threads() == 1
-            with utils.eval_env(dataset, planner, num_envs=2) as env:
+            with eval_env(dataset, planner, num_envs=2) as env:
                 pass  # never started: leaving must not raise
         finally:
             torch.set_num_threads(threads)

@@ -1,7 +1,5 @@
 """PointMaze waypoint controller, evaluation protocol and continuing-stream datasets."""
 
-from pathlib import Path
-
 import minari
 import numpy as np
 import pytest
@@ -72,13 +70,11 @@ class TestMazeDataset:
 
 def test_building_mazes_leaves_no_file(tmp_path, monkeypatch):
     """Gymnasium-Robotics writes each maze's XML into the temp folder and keeps it; the package's builders don't."""
-    import sys
     import tempfile
 
     import gymnasium as gym
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-    import utils
+    from torchrl_cplan.envs import make_gym_env
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # this test's own temp folder: only its files count
     gym.make("PointMaze_UMaze-v3").close()
@@ -87,7 +83,7 @@ def test_building_mazes_leaves_no_file(tmp_path, monkeypatch):
     leaked[0].unlink()
     make_maze_env("umaze").close()
     make_maze_env("medium", stream=True).close()
-    env = utils._base_env("PointMaze_UMaze-v3", {"continuing_task": True}, 300, "cpu")
+    env = make_gym_env("PointMaze_UMaze-v3", {"continuing_task": True}, 300, "cpu")
     env.rollout(3)
     env.close()
     assert list(tmp_path.iterdir()) == []

@@ -326,3 +326,49 @@ def test_goal_conditioned_last_row_is_known(make_loss):
         EDMLoss(OracleDenoiser(td["observation"], rows), history_length=C, goal_conditioned=True)(td)["loss_edm"].item()
         == 0
     )
+
+
+class TestValidateArgs:
+    """The value checks (NaN / inf, a device sync) behind ``validate_args``; shape checks always run."""
+
+    def losses(self, **kwargs):
+        teacher, student = teacher_and_student()
+        return {
+            "edm": EDMLoss(teacher, history_length=C, **kwargs),
+            "consistency": GuidedConsistencyDistillationLoss(student, teacher, history_length=C, **kwargs),
+        }
+
+    @pytest.mark.parametrize("name", ["edm", "consistency"])
+    def test_off_skips_value_checks_and_keeps_the_loss(self, name):
+        checked, unchecked = self.losses()[name], self.losses(validate_args=False)[name]
+        assert checked.validate_args and not unchecked.validate_args
+        unchecked.load_state_dict(checked.state_dict())
+        td = windows()
+        torch.manual_seed(0)
+        a = checked(td.clone())
+        torch.manual_seed(0)
+        b = unchecked(td.clone())
+        key = "loss_edm" if name == "edm" else "loss_consistency"
+        torch.testing.assert_close(a[key], b[key])
+        bad = windows()
+        bad["observation"][0, 3, 1] = float("nan")
+        with pytest.raises(ValueError, match="observation"):
+            checked(bad)
+        assert not torch.isfinite(unchecked(bad)[key])  # not checked: the NaN goes through
+        with pytest.raises(ValueError, match="observation"):  # shapes are always checked
+            unchecked(td.set("observation", torch.randn(8, C + H, D + 1)))
+
+    def test_inverse_dynamics_and_class_default(self):
+        h = InverseDynamics(obs_dim=4, action_dim=2)
+        td = TestInverseDynamicsLoss().transitions()
+        td["action"][0, 0] = float("inf")
+        with pytest.raises(ValueError, match="action"):
+            InverseDynamicsLoss(h)(td)
+        try:
+            InverseDynamicsLoss.set_default_validate_args(False)
+            assert not InverseDynamicsLoss(h).validate_args
+            assert InverseDynamicsLoss(h, validate_args=True).validate_args
+            assert EDMLoss(teacher_and_student()[0], history_length=C).validate_args  # another class: unchanged
+            InverseDynamicsLoss(h)(td)  # no error
+        finally:
+            InverseDynamicsLoss.set_default_validate_args(True)

@@ -290,6 +290,13 @@ class TestTrajectoryPlanner:
         assert rollout["action"].shape == (2, 12, ACT)
         assert not rollout["next", "done"].any()
         assert len(calls) == 3 * planner.network_calls  # one plan every 4 steps (no episode ended in 12 steps)
+        # built through the constructor around the same modules, with this planner's options
+        inner = actor.actor
+        assert type(inner) is TrajectoryPlanner and inner is not planner
+        assert (inner.action_steps, planner.action_steps) == (4, 1)
+        for name in ("denoiser", "sampler", "inverse_dynamics", "normalizer", "action_spec"):
+            assert getattr(inner, name) is getattr(planner, name)
+        assert torch.equal(inner.action_low, planner.action_low) and inner._seed == planner._seed
 
     @pytest.mark.parametrize("layout", ["serial", "parallel", "parallel-per-worker", "collector-per-worker"])
     def test_open_loop_in_every_layout_with_partial_resets(self, layout):
@@ -375,6 +382,98 @@ class TestTrajectoryPlanner:
             act(torch.zeros(2, 3, dtype=torch.long))
         with pytest.raises(ValueError, match="'step_count' must be >= 0"):
             act(torch.tensor([[1], [-2]]))
+
+    @pytest.mark.parametrize("method", ["cp", "dd"])
+    def test_validate_args_switch(self, method):
+        """Off, the value checks (syncs) are skipped: a NaN history gives NaN actions; on, it raises naming the key.
+        Valid inputs give the same actions either way; key and shape errors stay."""
+        checked, unchecked = make_planner(method, seed=0), make_planner(method, seed=0, validate_args=False)
+        assert checked.validate_args and not unchecked.validate_args
+        td = TensorDict(
+            {"observation_history": torch.randn(2, (C + 1) * OBS), "step_count": torch.tensor([[1], [9]])}, [2]
+        )
+        assert torch.equal(checked(td.clone())["action"], unchecked(td.clone())["action"])
+        nan = td.clone()
+        nan["observation_history"][1, 3] = float("nan")
+        with pytest.raises(ValueError, match="'observation_history' contains NaN"):
+            checked(nan.clone())
+        out = unchecked(nan.clone())["action"]
+        assert out.shape == (2, ACT) and torch.isnan(out[1]).all() and torch.isfinite(out[0]).all()
+        unchecked(TensorDict({**td, "target_return": torch.full((2, 1), 1.5)}, [2]))  # no range check either
+        with pytest.raises(ValueError, match="observation_history"):  # a shape check reads no value: it stays
+            unchecked(TensorDict({"observation_history": torch.randn(2, (C + 1) * OBS + 1)}, [2]))
+        with pytest.raises(KeyError, match="make_env_transforms"):
+            unchecked(TensorDict({"observation": torch.randn(2, OBS)}, [2]))
+
+    def test_validate_args_class_default(self):
+        from torchrl_cplan._utils import ValidateArgs
+
+        try:
+            TrajectoryPlanner.set_default_validate_args(False)  # this class only
+            assert not make_planner("cp").validate_args and make_planner("cp", validate_args=True).validate_args
+        finally:
+            del TrajectoryPlanner._validate_args_default  # back to the shared default
+        assert make_planner("cp").validate_args
+        try:
+            ValidateArgs.set_default_validate_args(False)  # every class that has not set its own
+            assert not make_planner("cp").validate_args
+        finally:
+            ValidateArgs.set_default_validate_args(True)
+        assert make_planner("cp", validate_args=False).open_loop(2).actor.validate_args is False
+
+    def test_validate_args_off_syncs_nothing_in_the_planner(self, monkeypatch):
+        """With validate_args=False, no check of the planner reads a tensor value (each would be a host sync)."""
+        import torchrl_cplan.modules.planner as planner_module
+
+        planner = make_planner("cp", seed=0, validate_args=False)
+        calls = []
+        import torchrl_cplan.modules.sampling as sampling_module
+
+        monkeypatch.setattr(planner_module, "check_finite", lambda *a: calls.append("check_finite"))
+        monkeypatch.setattr(sampling_module, "check_finite", lambda *a: calls.append("sampler_check_finite"))
+        for name in ("_check_action", "_check_step_count", "_check_target_return", "_check_guidance_scale"):
+            monkeypatch.setattr(planner, name, lambda *a, _n=name: calls.append(_n))
+        td = {"observation_history": torch.randn(2, (C + 1) * OBS), "step_count": torch.tensor([[1], [9]])}
+        planner(TensorDict({**td, "target_return": torch.ones(2, 1), "guidance_scale": torch.ones(2)}, [2]))
+        assert calls == []
+        planner.validate_args = True
+        planner(TensorDict({**td, "target_return": torch.ones(2, 1), "guidance_scale": torch.ones(2)}, [2]))
+        assert set(calls) == {"check_finite", "_check_action", "_check_step_count", "_check_target_return"} | {
+            "_check_guidance_scale",
+            "sampler_check_finite",
+        }
+
+    def test_load_planner_from_a_file_or_its_dictionary(self, tmp_path):
+        from torchrl_cplan.checkpoint import load_checkpoint, load_planner
+
+        cfg, teacher, student, h, normalizer = make_parts(seed=1)
+        payload = {
+            "model": cfg,
+            "student": student.state_dict(),
+            "teacher": teacher.state_dict(),
+            "inverse_dynamics": h.state_dict(),
+            "normalizer": normalizer.state_dict(),
+            "planner": {"guidance_scale": 0.5},
+        }
+        path = save_checkpoint(tmp_path / "ckpt.pt", payload)
+        history = TensorDict({"observation_history": torch.randn(3, (C + 1) * OBS)}, [3])
+        expected = TrajectoryPlanner.from_checkpoint(path, "dd", num_steps=3, seed=2)(history.clone())["action"]
+        for source in (path, load_checkpoint(path)):
+            planner = load_planner(source, "dd", num_steps=3, seed=2)
+            assert type(planner) is TrajectoryPlanner and planner.guidance_scale == 0.5
+            torch.testing.assert_close(planner(history.clone())["action"], expected, rtol=0, atol=0)
+        assert load_planner(path, "cp", compile=True).compiled
+        with pytest.raises(ValueError, match="lacks the section"):
+            load_planner({k: v for k, v in load_checkpoint(path).items() if k != "student"}, "cp")
+        with pytest.raises(ValueError, match="not a torchrl_cplan checkpoint"):
+            load_planner(payload, "cp")  # no format: not written by save_checkpoint
+        with pytest.raises(ValueError, match="method must be"):
+            load_planner(path, "ddpm")
+
+        class Mine(TrajectoryPlanner):
+            pass
+
+        assert type(Mine.from_checkpoint(path, "cp")) is Mine
 
     def test_guidance_scale_outside_the_distilled_range(self, tmp_path):
         cfg, teacher, student, h, normalizer = make_parts()

@@ -13,6 +13,26 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 
+class ValidateArgs:
+    """The ``validate_args`` switch of the losses, as ``torch.distributions`` has it.
+
+    Shape and key checks are Python-side and always run (nothing may broadcast silently). The VALUE checks (NaN or
+    inf in an input or a loss) read a tensor back to the host, a device sync on every call: they run when
+    ``validate_args`` is on, which is the default. ``Class.set_default_validate_args(False)`` turns them off for
+    one class, ``ValidateArgs.set_default_validate_args(False)`` for every class that has not set its own; the
+    constructor's ``validate_args`` decides for one instance.
+    """
+
+    _validate_args_default = True
+
+    @classmethod
+    def set_default_validate_args(cls, value: bool) -> None:
+        cls._validate_args_default = bool(value)
+
+    def _init_validate_args(self, validate_args: bool | None) -> None:
+        self.validate_args = type(self)._validate_args_default if validate_args is None else bool(validate_args)
+
+
 def check_trailing_shape(name: str, tensor: torch.Tensor, expected: Sequence[int | None]) -> None:
     """Raises ``ValueError`` unless ``tensor.shape`` ends with ``expected`` (``None`` matches any size)."""
     expected = tuple(expected)

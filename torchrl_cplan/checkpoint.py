@@ -14,7 +14,8 @@ Layout of the dictionary written by :func:`save_checkpoint` (``format = "torchrl
     training          what a trainer needs to resume exactly (raw weights, optimisers, step, RNG states)
     digests           SHA-256 of each section's tensors, checked by :func:`load_checkpoint`
 
-Writes are atomic: a temporary file in the same folder, flushed, then renamed over the target.
+Writes are atomic: a temporary file in the same folder, flushed, then renamed over the target. :func:`load_planner`
+builds a planner from a checkpoint (``TrajectoryPlanner.from_checkpoint`` calls it).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Any, Sequence
 import torch
 
 from torchrl_cplan._io import atomic_write
-from torchrl_cplan.modules import ConsistencyPrecond, EDMPrecond, InverseDynamics, TemporalUnet
+from torchrl_cplan.modules import ConsistencyPrecond, EDMPrecond, InverseDynamics, TemporalUnet, TrajectoryPlanner
 
 FORMAT = "torchrl_cplan/1"
 
@@ -189,3 +190,64 @@ def load_state(module: torch.nn.Module, state_dict: dict, name: str, path: str |
             f"missing {missing[:5]}, unexpected {unexpected[:5]}."
         )
     module.load_state_dict(state_dict)
+
+
+def load_planner(
+    path_or_payload: str | os.PathLike | dict[str, Any],
+    method: str = "cp",
+    *,
+    num_steps: int | None = None,
+    device: torch.device | str | None = None,
+    compile: bool | dict[str, Any] | None = False,
+    planner_class: type[TrajectoryPlanner] | None = None,
+    **kwargs,
+) -> TrajectoryPlanner:
+    """A :class:`~torchrl_cplan.modules.TrajectoryPlanner` from one checkpoint: a file, or its loaded dictionary.
+
+    ``method="cp"`` uses the ``student`` weights, ``"dd"`` the ``teacher``'s; the history length and horizon come
+    from the checkpoint's ``model`` section, the planner options from its ``planner`` section (if any), then from
+    ``kwargs`` (any constructor or sampler option: ``guidance_scale``, ``S_churn``, ``seed``, ...). The networks are
+    in eval mode. ``compile``: ``True`` or a dict of ``torch.compile`` kwargs (see
+    :meth:`~torchrl_cplan.modules.TrajectoryPlanner.compile_denoiser`). A dictionary is taken as loaded (its format
+    and sections are checked; its digests were when :func:`load_checkpoint` read it). ``planner_class``: the class
+    to build (default ``TrajectoryPlanner``; ``TrajectoryPlanner.from_checkpoint`` passes its own).
+
+    Examples:
+        >>> from torchrl_cplan.data import Normalizer
+        >>> cfg = model_config(3, 2, history_length=2, horizon=8, dim=8, dim_mults=(1, 2))
+        >>> payload = {"format": FORMAT, "model": cfg, "teacher": build_teacher(cfg).state_dict(),
+        ...            "inverse_dynamics": build_inverse_dynamics(cfg).state_dict(),
+        ...            "normalizer": Normalizer.identity(3).state_dict()}
+        >>> load_planner(payload, "dd", num_steps=5).network_calls
+        9
+    """
+    from torchrl_cplan.data.normalizer import Normalizer
+
+    if method not in ("cp", "dd"):
+        raise ValueError(f"method must be 'cp' (consistency planner) or 'dd' (Decision Diffuser), found {method!r}.")
+    network = "student" if method == "cp" else "teacher"
+    require = ("model", "normalizer", "inverse_dynamics", network)
+    if isinstance(path_or_payload, dict):
+        ckpt, where = path_or_payload, "<checkpoint dictionary>"
+        if ckpt.get("format") != FORMAT:
+            raise ValueError(f"The dictionary is not a torchrl_cplan checkpoint (expected format {FORMAT!r}).")
+        missing = [key for key in require if key not in ckpt]
+        if missing:
+            raise ValueError(f"The checkpoint dictionary lacks the section(s) {missing}; found {sorted(ckpt)}.")
+    else:
+        ckpt, where = load_checkpoint(path_or_payload, require=require), path_or_payload
+    cfg = ckpt["model"]
+    denoiser = build_student(cfg) if method == "cp" else build_teacher(cfg)
+    load_state(denoiser, ckpt[network], network, where)
+    if method == "cp":
+        denoiser.guidance_range = distilled_guidance_range(ckpt)
+    inverse_dynamics = build_inverse_dynamics(cfg)
+    load_state(inverse_dynamics, ckpt["inverse_dynamics"], "inverse_dynamics", where)
+    normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
+    options = {"horizon": cfg["horizon"], "history_length": cfg["history_length"], **ckpt.get("planner", {})}
+    options.update(kwargs)
+    if num_steps is not None:
+        options["num_steps"] = num_steps
+    cls = TrajectoryPlanner if planner_class is None else planner_class
+    build = cls.consistency if method == "cp" else cls.decision_diffuser
+    return build(denoiser.eval(), inverse_dynamics.eval(), normalizer, device=device, compile=compile, **options)

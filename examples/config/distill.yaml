@@ -1,15 +1,13 @@
-# Stage 2: guided consistency distillation of the student from a stage-1 checkpoint (Algorithm 1).
+# Stage 2: guided consistency distillation of the student from a stage-1 checkpoint (Algorithm 1), cpu preset.
+# The cpu preset: sized so that each stage runs in minutes on 2 cores and still learns (a ~1M-parameter
+# U-Net, batch 256, a larger learning rate with warm-up).
 #   python examples/distill.py teacher_checkpoint=runs/teacher/X/checkpoint.pt
 defaults:
-  - replay_buffer: windows
-  - loss: consistency
-  - optim: adam
   - logger: csv
   - _self_
-  - preset: cpu
-  - stage_preset: distill_${preset}
 
 stage: distill
+preset: cpu
 seed: 0
 device: auto
 num_threads: null
@@ -18,6 +16,27 @@ teacher_checkpoint: ???   # a stage-1 checkpoint; the network, data, normaliser 
 dataset:
   datasets_root: null     # null: the one recorded in the checkpoint (or Minari's default)
   cache_root: null
+
+replay_buffer:            # windows of the teacher's C, H, discount and normaliser (from its checkpoint)
+  batch_size: 256
+
+loss:                     # Algorithm 1
+  num_scales: 40                  # N of the Karras grid (eq. 2)
+  guidance_scale_min: 0.0         # w ~ U[w_min, w_max]
+  guidance_scale_max: 1.0
+  solver: heun                    # teacher ODE step: heun | euler
+  distance: l2                    # l2 | pseudo_huber
+  weighting: uniform              # uniform (lambda = 1) | inverse_step (1 / (t_{n+1} - t_n), iCT)
+  target_ema: 0.95                # mu of the target network theta^- (SoftUpdate eps)
+  goal_conditioned: null          # null: as the teacher was trained
+
+optim:
+  name: adam
+  lr: 1.0e-4  # the paper's lr (3e-4 made the student less consistent with steps: benchmarks/results/consistency_check.json)
+  weight_decay: 0.0
+  warmup_steps: 100
+  grad_clip: 1.0
+  ema_decay: 0.99
 
 train:
   steps: 1500

@@ -1,17 +1,17 @@
-# Evaluation of the planners from a checkpoint: the consistency planner (student) and the Decision Diffuser
-# baseline (teacher, Heun), in many environments at once.
-#   python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt                     # planner=cp, N=2
-#   python examples/evaluate.py checkpoint=... planner=dd planner.num_steps=20 eval.episodes=50 eval.seeds=[0,1,2]
-#   python examples/evaluate.py checkpoint=... eval.compare=true   # both planners over eval.cp_steps / dd_steps
+# Evaluation of the planners from a checkpoint, cpu preset: the consistency planner (student) and the Decision
+# Diffuser baseline (teacher, Heun), in many environments at once.
+#   python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt                 # planner=cp, N=2
+#   python examples/evaluate.py checkpoint=... planner=dd planner.num_steps=20 eval.seeds=[0,1,2]
+#   python examples/evaluate.py checkpoint=... eval.compare=true   # both planners over cp_steps / dd_steps
 #   python examples/evaluate.py checkpoint=... planner=dd planner.S_churn=40   # DD with EDM's stochastic sampler
+#   python examples/evaluate.py checkpoint=... planner.compile=true   # torch.compile the denoiser (CUDA graphs on GPU)
 defaults:
-  - planner: cp
+  - planner: cp            # cp | dd
   - logger: csv
   - _self_
-  - preset: cpu
-  - stage_preset: evaluate_${preset}
 
 stage: evaluate
+preset: cpu
 seed: 0
 device: auto
 num_threads: null

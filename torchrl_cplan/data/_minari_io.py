@@ -54,8 +54,10 @@ def _network_reachable() -> bool:
         return False
 
 
-def locate_minari_dataset(dataset_id: str, download: bool = False) -> Path:
+def locate_minari_dataset(dataset_id: str, download: bool = False, root: str | os.PathLike | None = None) -> Path:
     """Returns the ``data`` folder of a local Minari dataset (a dataset id or a path to a dataset folder).
+
+    ``root``: the datasets folder to look in (and download to) instead of :func:`minari_root`.
 
     Raises:
         FileNotFoundError: at once when the dataset is not local and ``download`` is False, or when the remote cannot
@@ -66,7 +68,8 @@ def locate_minari_dataset(dataset_id: str, download: bool = False) -> Path:
         return candidate / "data"
     if (candidate / _METADATA_FILE).is_file() and candidate.name == "data":
         return candidate
-    data_path = minari_root() / dataset_id / "data"
+    base = Path(os.path.expanduser(root)).resolve() if root is not None else minari_root()
+    data_path = base / dataset_id / "data"
     if (data_path / _METADATA_FILE).is_file():
         return data_path
     if not download:
@@ -78,12 +81,19 @@ def locate_minari_dataset(dataset_id: str, download: bool = False) -> Path:
         )
     import minari
 
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(base)  # where minari downloads to
     try:
         minari.download_dataset(dataset_id)
     except Exception as err:  # minari raises several types for an unknown remote id
         raise FileNotFoundError(
             f"Downloading {dataset_id!r} failed: {err}. " + _not_found_message(dataset_id, data_path)
         ) from err
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
     return data_path
 
 

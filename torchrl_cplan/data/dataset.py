@@ -40,7 +40,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_cplan.data import _cache, _minari_io
 from torchrl_cplan.data.normalizer import Normalizer
 
-__all__ = ["OfflineDataset", "load_dataset"]
+__all__ = ["OfflineDataset", "goal_augmented", "load_checkpoint_dataset", "load_dataset"]
 
 
 class OfflineDataset:
@@ -195,6 +195,7 @@ def load_dataset(
     cache: bool = True,
     cache_root: str | Path | None = None,
     rebuild: bool = False,
+    datasets_root: str | Path | None = None,
 ) -> OfflineDataset:
     """Loads a Minari dataset as an :class:`OfflineDataset`, converting it once into a memory-mapped cache.
 
@@ -212,6 +213,8 @@ def load_dataset(
         cache_root (str or Path, optional): the cache folder; defaults to ``$TORCHRL_CPLAN_CACHE`` or
             ``~/.cache/torchrl_cplan``.
         rebuild (bool, optional): convert again even if a valid cache entry exists. Defaults to ``False``.
+        datasets_root (str or Path, optional): the Minari datasets folder to look in instead of
+            ``$MINARI_DATASETS_PATH`` (or ``~/.minari/datasets``).
 
     Returns:
         OfflineDataset: step tensors memory-mapped from the cache (in memory when ``cache=False``).
@@ -228,7 +231,7 @@ def load_dataset(
     """
     entry = _cache.cache_dir(dataset_id, None if cache_root is None else Path(cache_root))
     try:
-        data_path = _minari_io.locate_minari_dataset(dataset_id, download=download)
+        data_path = _minari_io.locate_minari_dataset(dataset_id, download=download, root=datasets_root)
     except FileNotFoundError:
         found = _cache.read_cache(entry, None) if cache and not rebuild else None
         if found is None:
@@ -254,3 +257,56 @@ def load_dataset(
     }
     td, meta = _cache.write_cache(entry, td, meta)
     return OfflineDataset(td["steps"], td["episodes"], dataset_id, meta["minari_metadata"], entry)
+
+
+def goal_augmented(data: OfflineDataset, goal_key: str) -> OfflineDataset:
+    """The same dataset with ``goal_key`` appended to every state: ``observation = [s, g]`` (and under ``"next"``).
+
+    A goal-reaching dataset (PointMaze) becomes a goal-conditioned one: the plan carries the goal in its last
+    columns, the history fixes it, and the evaluation environment appends the same key
+    (:func:`torchrl_cplan.envs.make_eval_env`), so that planner, inverse dynamics and normaliser need nothing
+    goal-specific. Raises a ``KeyError`` naming the key when the dataset lacks it.
+    """
+    steps = data.steps
+    for key in (goal_key, ("next", goal_key)):
+        if key not in steps.keys(include_nested=True):
+            raise KeyError(
+                f"Dataset {data.dataset_id!r} has no key {key!r} to append to the states "
+                f"(goal_key={goal_key!r}); found {sorted(map(str, steps.keys(True, True)))}."
+            )
+    new = steps.select(*[k for k in steps.keys() if k not in ("observation", "next")]).to_tensordict()
+    new["observation"] = torch.cat([steps["observation"], steps[goal_key]], -1)
+    nxt = steps["next"].exclude("observation").to_tensordict()
+    nxt["observation"] = torch.cat([steps["next", "observation"], steps["next", goal_key]], -1)
+    new["next"] = nxt
+    return OfflineDataset(new, data.episodes, data.dataset_id, data.metadata, data.cache_path)
+
+
+def load_checkpoint_dataset(
+    dataset: dict,
+    *,
+    datasets_root: str | Path | None = None,
+    cache_root: str | Path | None = None,
+) -> OfflineDataset:
+    """The dataset a checkpoint was trained on, from its ``dataset`` section, states built the same way.
+
+    Opens ``dataset["id"]`` (from ``datasets_root``, else the section's ``datasets_root``, else Minari's folder),
+    appends the goal when the section names a ``goal_key``, and checks the state size against ``obs_dim``.
+
+    Examples:
+        >>> from torchrl_cplan.checkpoint import load_checkpoint  # doctest: +SKIP
+        >>> data = load_checkpoint_dataset(load_checkpoint("runs/teacher/x/checkpoint.pt")["dataset"])  # doctest: +SKIP
+    """
+    if not dataset.get("id"):
+        raise ValueError("The checkpoint's dataset section names no dataset (dataset.id).")
+    root = datasets_root or dataset.get("datasets_root")
+    data = load_dataset(dataset["id"], cache_root=cache_root, datasets_root=root)
+    if dataset.get("goal_key"):
+        data = goal_augmented(data, dataset["goal_key"])
+    expected = dataset.get("obs_dim")
+    if expected is not None and data.obs_dim != int(expected):
+        raise ValueError(
+            f"Dataset {dataset['id']!r} gives {data.obs_dim}-d states (goal_key={dataset.get('goal_key')!r}), "
+            f"the checkpoint's dataset section says obs_dim={expected}."
+        )
+    return data

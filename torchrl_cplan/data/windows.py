@@ -32,7 +32,7 @@ Seeded sampling: pass ``generator=torch.Generator().manual_seed(...)``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -41,8 +41,10 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Transform
 
 from torchrl_cplan.data._returns import TRUNCATION_MODES, discounted_return_to_go
-from torchrl_cplan.data.dataset import OfflineDataset
 from torchrl_cplan.data.normalizer import Normalizer
+
+if TYPE_CHECKING:  # the dataset builds its buffers through this module: no import cycle at run time
+    from torchrl_cplan.data.dataset import OfflineDataset
 
 __all__ = [
     "StepSampler",

@@ -16,14 +16,27 @@ first real row. It never pads with zeros in normalised space.
 every network call and after the last step; optionally (maze tasks) the goal is written into the last row
 (Diffuser's maze2d conditioning). The action is ``h(s_k, s_{k+1})`` with ``s_k`` the OBSERVED current state and
 ``s_{k+1}`` the planned next state.
+
+**Validation.** Every input check that reads values (finite history and goal, whole non-negative step counts,
+target returns in [0, 1], guidance scales inside the distilled range) and the finite-action check sit in one place,
+:meth:`TrajectoryPlanner._validate`, behind a switch: ``validate_args`` (on by default; the class default is flipped by
+``TrajectoryPlanner.set_default_validate_args``, as in ``torch.distributions``). Each of those checks is a
+device-to-host sync; with ``validate_args=False`` the planner itself does none (shape and key checks stay on: they
+read no values).
+
+**Compile and export.** ``compile=True`` (or a dict of ``torch.compile`` keyword arguments) runs every network call
+through ``torch.compile`` (CUDA graphs, ``mode="reduce-overhead"``, on CUDA; inductor's default mode on CPU), see
+:meth:`TrajectoryPlanner.compile_denoiser`. :meth:`TrajectoryPlanner.export` writes the whole planner (normaliser,
+history inpainting, every sampler step, inverse dynamics, action clamp) as one AOTInductor ``.pt2`` package that a
+process without ``torchrl_cplan`` loads with ``torch._inductor.aoti_load_package``
+(:mod:`torchrl_cplan.modules.export`).
 """
 
 from __future__ import annotations
 
-import copy
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -33,14 +46,46 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MultiStepActorWrapper
 
-from torchrl_cplan._utils import check_finite, get_entry
+from torchrl_cplan._utils import ValidateArgs, check_finite, get_entry
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond
 from torchrl_cplan.modules.inverse_dynamics import InverseDynamics
-from torchrl_cplan.modules.planner_samplers import ConsistencyPlanSampler, HeunPlanSampler
-from torchrl_cplan.modules.samplers import inpaint_history
+from torchrl_cplan.modules.sampling import ConsistencyPlanSampler, HeunPlanSampler, inpaint_history
 
 
-class TrajectoryPlanner(TensorDictModuleBase):
+def _as_compile_options(value: bool | Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The ``compile`` option as ``torch.compile`` kwargs (``None``: eager); mappings (a hydra config too) are copied
+    into plain dicts."""
+    if value is None or value is False:
+        return None
+    if value is True:
+        return {}
+    if isinstance(value, Mapping):
+
+        def plain(v):
+            return {str(k): plain(x) for k, x in v.items()} if isinstance(v, Mapping) else v
+
+        return plain(value)
+    raise TypeError(f"compile must be a bool or a dict of torch.compile keyword arguments, found {value!r}.")
+
+
+def resolve_compile_options(options: Mapping[str, Any], device_type: str) -> dict[str, Any]:
+    """``torch.compile`` kwargs for a device: ``mode="reduce-overhead"`` (CUDA graphs) on CUDA unless ``mode``,
+    ``options`` or a backend other than inductor is given; inductor's default mode elsewhere.
+
+    Examples:
+        >>> resolve_compile_options({}, "cuda"), resolve_compile_options({}, "cpu")
+        ({'mode': 'reduce-overhead'}, {})
+        >>> resolve_compile_options({"backend": "aot_eager"}, "cuda")
+        {'backend': 'aot_eager'}
+    """
+    out = dict(options)
+    inductor = out.get("backend", "inductor") == "inductor"
+    if device_type == "cuda" and inductor and out.get("mode") is None and out.get("options") is None:
+        out["mode"] = "reduce-overhead"
+    return out
+
+
+class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
     """A TorchRL policy that plans ``H`` future states with a diffusion or consistency model and acts on the first.
 
     Reads ``observation_history`` (``[*B, (C+1) * obs_dim]`` from ``CatFrames``, or ``[*B, C+1, obs_dim]``), and
@@ -63,9 +108,17 @@ class TrajectoryPlanner(TensorDictModuleBase):
             the other dimensions of that row are set to 0 in environment units (Diffuser's maze2d: zero velocity).
         return_plan: also write the plan.
         action_steps: actions written per plan, ``[*B, action_steps, action_dim]`` along the plan when above 1 (for
-            :meth:`open_loop`, which sets it).
+            :meth:`open_loop`, which builds such a planner around the same modules).
         guidance_check: what a guidance scale outside the student's distilled range (``denoiser.guidance_range``,
-            e.g. ``(0, 1)``) does: ``"warn"`` (once), ``"raise"`` or ``"off"``. A NaN one always raises.
+            e.g. ``(0, 1)``) does: ``"warn"`` (once), ``"raise"`` or ``"off"``. A NaN one raises. The constructor's
+            values are always checked; per-call ones are checks of :meth:`_validate` (with ``validate_args``).
+        validate_args: run :meth:`_validate` (every input check that reads values: one device-to-host sync each) at
+            every call; ``None`` (default) takes the class default, ``True`` unless flipped by
+            ``TrajectoryPlanner.set_default_validate_args(False)`` (or, for every class with the switch, the losses
+            too, ``torchrl_cplan._utils.ValidateArgs.set_default_validate_args``). Off, invalid inputs give undefined
+            actions instead of errors.
+        compile: ``True`` or a dict of ``torch.compile`` keyword arguments: every network call goes through
+            ``torch.compile(denoiser)`` (see :meth:`compile_denoiser`); ``False`` (default): eager.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
             ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
             from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
@@ -107,6 +160,8 @@ class TrajectoryPlanner(TensorDictModuleBase):
         return_plan: bool = False,
         action_steps: int = 1,
         guidance_check: str = "warn",
+        validate_args: bool | None = None,
+        compile: bool | Mapping[str, Any] | None = False,
         seed: int | None = None,
         device: torch.device | str | None = None,
     ):
@@ -144,9 +199,12 @@ class TrajectoryPlanner(TensorDictModuleBase):
         self.action_steps = int(action_steps)
         self.in_keys = [history_key] + ([goal_key] if goal_key is not None else [])
         self.out_keys = [action_key] + ([plan_key] if return_plan else [])
+        self._init_validate_args(validate_args)
         self._seed = seed
         self._generator: torch.Generator | None = None
-        self._compiled: Callable | None = None
+        self._compile_options = _as_compile_options(compile)
+        # (device type, denoiser, its compiled callable): a tuple, so that nn.Module registers no submodule for it
+        self._compiled: tuple[str, nn.Module, Callable] | None = None
         if device is not None:
             self.to(device)
 
@@ -188,49 +246,26 @@ class TrajectoryPlanner(TensorDictModuleBase):
     @classmethod
     def from_checkpoint(
         cls,
-        path: str | Path,
+        path: str | Path | dict,
         method: str = "cp",
         *,
         num_steps: int | None = None,
         device: torch.device | str | None = None,
+        compile: bool | Mapping[str, Any] | None = False,
         **kwargs,
     ) -> "TrajectoryPlanner":
-        """Builds a planner from one checkpoint file (:mod:`torchrl_cplan.checkpoint` layout).
+        """Builds a planner from one checkpoint file (:mod:`torchrl_cplan.checkpoint` layout), or from its already
+        loaded dictionary: :func:`torchrl_cplan.checkpoint.load_planner`, building this class.
 
         ``method="cp"`` uses the ``student`` weights, ``"dd"`` the ``teacher``'s; the history length and horizon
         come from the checkpoint's ``model`` section, the planner options from its ``planner`` section (if any),
-        then from ``kwargs``.
+        then from ``kwargs``. ``compile``: see the constructor (``True``, or a dict of ``torch.compile`` kwargs).
         """
-        from torchrl_cplan.checkpoint import (
-            build_inverse_dynamics,
-            build_student,
-            build_teacher,
-            distilled_guidance_range,
-            load_checkpoint,
-            load_state,
-        )
-        from torchrl_cplan.data.normalizer import Normalizer
+        from torchrl_cplan.checkpoint import load_planner  # checkpoint imports the modules: import it here
 
-        if method not in ("cp", "dd"):
-            raise ValueError(
-                f"method must be 'cp' (consistency planner) or 'dd' (Decision Diffuser), found {method!r}."
-            )
-        network = "student" if method == "cp" else "teacher"
-        ckpt = load_checkpoint(path, require=("model", "normalizer", "inverse_dynamics", network))
-        cfg = ckpt["model"]
-        denoiser = build_student(cfg) if method == "cp" else build_teacher(cfg)
-        load_state(denoiser, ckpt[network], network, path)
-        if method == "cp":
-            denoiser.guidance_range = distilled_guidance_range(ckpt)
-        inverse_dynamics = build_inverse_dynamics(cfg)
-        load_state(inverse_dynamics, ckpt["inverse_dynamics"], "inverse_dynamics", path)
-        normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
-        options = {"horizon": cfg["horizon"], "history_length": cfg["history_length"], **ckpt.get("planner", {})}
-        options.update(kwargs)
-        if num_steps is not None:
-            options["num_steps"] = num_steps
-        build = cls.consistency if method == "cp" else cls.decision_diffuser
-        return build(denoiser.eval(), inverse_dynamics.eval(), normalizer, device=device, **options)
+        return load_planner(
+            path, method, num_steps=num_steps, device=device, compile=compile, planner_class=cls, **kwargs
+        )
 
     def config(self) -> dict[str, Any]:
         """The planner options, as saved in a checkpoint's ``planner`` section."""
@@ -269,9 +304,39 @@ class TrajectoryPlanner(TensorDictModuleBase):
         """
         if not 1 <= n_steps <= self.horizon - 1:
             raise ValueError(f"n_steps must be in [1, horizon - 1 = {self.horizon - 1}], found {n_steps}.")
-        planner = copy.copy(self)  # the same modules, another number of actions per plan
-        planner.action_steps = int(n_steps)
-        return OpenLoopPlanner(planner)
+        return OpenLoopPlanner(self._rebuild(action_steps=int(n_steps)))
+
+    def _rebuild(self, **changes) -> "TrajectoryPlanner":
+        """A new planner through the constructor around the SAME modules (denoiser, sampler, inverse dynamics,
+        normaliser), with this one's options (:meth:`_options`) updated by ``changes``, e.g. ``action_steps=4``."""
+        options = {**self._options(), **changes}
+        return type(self)(self.denoiser, self.sampler, self.inverse_dynamics, self.normalizer, **options)
+
+    def _options(self) -> dict[str, Any]:
+        """The constructor's keyword arguments that rebuild this planner around its modules (current values)."""
+        return {
+            "horizon": self.horizon,
+            "history_length": self.history_length,
+            "target_return": self.target_return,
+            "guidance_scale": self.guidance_scale,
+            "action_spec": self.action_spec,
+            "observation_key": self.observation_key,
+            "history_key": self.history_key,
+            "action_key": self.action_key,
+            "plan_key": self.plan_key,
+            "step_count_key": self.step_count_key,
+            "target_return_key": self.target_return_key,
+            "guidance_scale_key": self.guidance_scale_key,
+            "goal_key": self.goal_key,
+            "goal_dims": self.goal_dims,
+            "return_plan": self.return_plan,
+            "action_steps": self.action_steps,
+            "guidance_check": self.guidance_check,
+            "validate_args": self.validate_args,
+            "compile": False if self._compile_options is None else dict(self._compile_options),
+            "seed": self._seed,
+            "device": self.device,
+        }
 
     # ---------------------------------------------------------------- state
     @property
@@ -298,12 +363,88 @@ class TrajectoryPlanner(TensorDictModuleBase):
                 self._generator.manual_seed(self._seed)
         return self._generator
 
-    def compile_denoiser(self, **kwargs) -> "TrajectoryPlanner":
-        """Runs the denoiser under ``torch.compile(**kwargs)`` (e.g. ``mode="reduce-overhead"`` for CUDA graphs)."""
-        self._compiled = torch.compile(self.denoiser, **kwargs)
+    @property
+    def compiled(self) -> bool:
+        """Whether the network calls go through ``torch.compile`` (:meth:`compile_denoiser`)."""
+        return self._compile_options is not None
+
+    def compile_denoiser(self, enabled: bool = True, **kwargs) -> "TrajectoryPlanner":
+        """Runs every network call of the sampler through ``torch.compile(denoiser, **kwargs)``; returns ``self``.
+
+        The constructor's ``compile`` option, set afterwards (``enabled=False``: back to eager). Without ``mode``,
+        ``options`` or another ``backend`` in ``kwargs``, the mode follows the planner's device at the first call:
+        ``"reduce-overhead"`` (CUDA graphs) on CUDA, inductor's default on CPU. The sampler steps and inpainting stay
+        in Python between the calls: one graph serves every step (the noise level is a tensor input), compiled at
+        the first call of each input shape (batch size) and reused by every later planner over a network of that
+        structure in the process (dynamo's cache), e.g. each ``N`` of a benchmark or :meth:`open_loop`'s planner.
+        Input validation (:meth:`_validate`) runs outside the compiled region; the networks' own value checks are
+        skipped inside it. For one ahead-of-time artifact of the whole planner, see :meth:`export`.
+        """
+        self._compile_options = dict(kwargs) if enabled else None
+        self._compiled = None
         return self
 
-    # ---------------------------------------------------------------- forward
+    def _network(self) -> Callable:
+        """The denoiser, or its compiled callable (made once per device type and denoiser)."""
+        if self._compile_options is None:
+            return self.denoiser
+        device_type = self.device.type
+        cached = self._compiled
+        if cached is None or cached[0] != device_type or cached[1] is not self.denoiser:
+            options = resolve_compile_options(self._compile_options, device_type)
+            self._compiled = cached = (device_type, self.denoiser, torch.compile(self.denoiser, **options))
+        return cached[2]
+
+    def export(
+        self,
+        path: str | Path,
+        batch_size: int = 1,
+        *,
+        step_count: bool = False,
+        inductor_configs: dict[str, Any] | None = None,
+    ) -> Path:
+        """Writes this planner as one ahead-of-time compiled ``.pt2`` package (``torch.export`` + AOTInductor).
+
+        See :func:`torchrl_cplan.modules.export.export_planner` (the inputs, the noise and the metadata). A process
+        without ``torchrl_cplan`` loads and calls it with torch alone::
+
+            policy = torch._inductor.aoti_load_package("planner.pt2")
+            action = policy(observation_history, noise)  # [B, (C+1) * obs_dim], [B, K, C+H, obs_dim]
+        """
+        from torchrl_cplan.modules.export import export_planner
+
+        return export_planner(self, path, batch_size, step_count=step_count, inductor_configs=inductor_configs)
+
+    # ---------------------------------------------------------------- validation
+    def _validate(self, tensordict: TensorDictBase) -> None:
+        """Every input check that reads values, in one place: ``forward`` calls it first when ``validate_args``.
+
+        The history and the goal are finite; ``step_count`` holds whole counts ``>= 0``; a per-call target return
+        lies in [0, 1]; a per-call guidance scale is not NaN and lies inside the student's distilled range
+        (``guidance_check``). Each raises naming the key. Each is a device-to-host sync, which is why they sit
+        behind the switch; the key and shape checks (no sync) run in ``forward`` either way.
+        """
+        history = self._read_history(tensordict)
+        check_finite(f"{self.history_key!r}", history)
+        batch = history[..., 0, 0].numel()
+        step_count = self._read_step_count(tensordict, batch)
+        if step_count is not None:
+            self._check_step_count(step_count)
+        if self.target_return_key in tensordict.keys(include_nested=True):
+            target_return = self._per_call(tensordict, self.target_return_key, self.target_return, batch)
+            self._check_target_return(target_return, f"{self.target_return_key!r}")
+        if self.guidance_scale_key in tensordict.keys(include_nested=True):
+            guidance_scale = self._per_call(tensordict, self.guidance_scale_key, self.guidance_scale, batch)
+            self._check_guidance_scale(guidance_scale, f"{self.guidance_scale_key!r}")
+        if self.goal_key is not None:
+            check_finite(f"{self.goal_key!r}", get_entry(tensordict, self.goal_key))
+
+    @staticmethod
+    def _check_action(action: torch.Tensor) -> None:
+        """The output check of ``validate_args``: a non-finite action raises."""
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("The planner produced a non-finite action (check the networks' weights and inputs).")
+
     def _check_guidance_scale(self, value: torch.Tensor, name: str) -> None:
         """NaN raises; outside the student's distilled ``guidance_range`` warns once, raises or passes."""
         if bool(torch.isnan(value).any()):
@@ -321,7 +462,7 @@ class TrajectoryPlanner(TensorDictModuleBase):
         if self.guidance_check == "raise":
             raise ValueError(message)
         if not self._warned_guidance:
-            warnings.warn(message, stacklevel=3)
+            warnings.warn(message, stacklevel=4)
             self._warned_guidance = True
 
     @staticmethod
@@ -329,7 +470,18 @@ class TrajectoryPlanner(TensorDictModuleBase):
         if not bool(((value >= 0) & (value <= 1)).all()):
             raise ValueError(f"{name} must lie in [0, 1] (a normalised return), found {value.flatten()[:8].tolist()}.")
 
+    def _check_step_count(self, step_count: torch.Tensor) -> None:
+        """Whole (integral, finite) counts ``>= 0``; ``step_count`` as read by :meth:`_read_step_count`."""
+        name = f"{self.step_count_key!r}"
+        if step_count.is_floating_point():
+            if not bool((torch.isfinite(step_count) & (step_count == step_count.round())).all()):
+                raise ValueError(f"{name} must hold whole step counts, found {step_count[:8].tolist()}.")
+        if bool((step_count < 0).any()):
+            raise ValueError(f"{name} must be >= 0, found {step_count[:8].tolist()}.")
+
+    # ---------------------------------------------------------------- inputs (key and shape checks: no sync)
     def _read_history(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The history as ``[*B, C+1, obs_dim]``, as stored (dtype and device kept); key and shape checked."""
         hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
         history = get_entry(tensordict, self.history_key, hint=hint)
         rows, dim = self.history_length + 1, self.obs_dim
@@ -341,38 +493,25 @@ class TrajectoryPlanner(TensorDictModuleBase):
                 f"observations of size {dim}), found {list(history.shape)}: check the observation size and "
                 f"CatFrames' N."
             )
-        check_finite(f"{self.history_key!r}", history)
-        return history.to(self.device, torch.float32)
+        return history
 
-    def _repad(self, history: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
-        """Rows before the episode start repeat the first real row (needs ``step_count``)."""
+    def _read_step_count(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor | None:
+        """``step_count`` as ``[B]`` (its dtype kept), or ``None``; a wrong shape or dtype raises naming the key."""
         step_count = tensordict.get(self.step_count_key, default=None)
         if step_count is None:
-            return history
-        step_count = self._check_step_count(step_count, history.shape[0]).to(history.device)
-        rows = torch.arange(self.history_length + 1, device=history.device)
-        index = torch.maximum(rows, (self.history_length - step_count).clamp(min=0)[:, None])
-        index = index.clamp(max=self.history_length)
-        return history.gather(-2, index[:, :, None].expand_as(history))
-
-    def _check_step_count(self, step_count: torch.Tensor, batch: int) -> torch.Tensor:
-        """``step_count`` as ``[B]`` int64: integral floats are cast, anything else raises naming the key."""
+            return None
         name = f"{self.step_count_key!r}"
         if step_count.numel() != batch or (step_count.ndim and step_count.shape[-1] not in (1, batch)):
             raise ValueError(
                 f"{name} must have shape [*B, 1] with one count per environment ({batch} in all), "
                 f"found {list(step_count.shape)}."
             )
-        step_count = step_count.reshape(-1)
-        if step_count.is_floating_point():
-            if not bool((torch.isfinite(step_count) & (step_count == step_count.round())).all()):
-                raise ValueError(f"{name} must hold whole step counts, found {step_count[:8].tolist()}.")
-            step_count = step_count.long()
-        elif step_count.dtype == torch.bool or step_count.is_complex():
+        if step_count.dtype == torch.bool or step_count.is_complex():
             raise ValueError(f"{name} must be an integer tensor, found dtype {step_count.dtype}.")
-        if bool((step_count < 0).any()):
-            raise ValueError(f"{name} must be >= 0, found {step_count[:8].tolist()}.")
-        return step_count.long()
+        return step_count.reshape(-1)
+
+    def _read_goal(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
+        return get_entry(tensordict, self.goal_key).to(self.device, torch.float32).reshape(batch, -1)
 
     def _per_call(self, tensordict: TensorDictBase, key: NestedKey, default: float, batch: int) -> torch.Tensor:
         value = tensordict.get(key, default=None)
@@ -383,29 +522,22 @@ class TrajectoryPlanner(TensorDictModuleBase):
             raise ValueError(f"{key!r} must hold 1 or {batch} values, found shape {list(value.shape)}.")
         return value.reshape(-1).expand(batch)
 
+    # ---------------------------------------------------------------- forward
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        history = self._read_history(tensordict)
+        if self.validate_args:
+            self._validate(tensordict)
+        history = self._read_history(tensordict).to(self.device, torch.float32)
         batch_shape = history.shape[:-2]
         history = history.reshape(-1, self.history_length + 1, self.obs_dim)
         batch = history.shape[0]
-        history = self._repad(history, tensordict)
+        step_count = self._read_step_count(tensordict, batch)
+        if step_count is not None:
+            history = self._repad(history, step_count.to(history.device).long())
         known = self.normalizer.normalize(history)
-
         target_return = self._per_call(tensordict, self.target_return_key, self.target_return, batch)
-        self._check_target_return(target_return, f"{self.target_return_key!r}")
         guidance_scale = self._per_call(tensordict, self.guidance_scale_key, self.guidance_scale, batch)
-        if self.guidance_scale_key in tensordict.keys(include_nested=True):
-            self._check_guidance_scale(guidance_scale, f"{self.guidance_scale_key!r}")
-
-        goal_row = None
-        if self.goal_key is not None:
-            goal_row = self._goal_row(tensordict, batch)
-
-        def inpaint(x: torch.Tensor) -> torch.Tensor:
-            x = inpaint_history(x, known)
-            if goal_row is not None:
-                x = torch.cat([x[:, :-1], goal_row], dim=1)
-            return x
+        goal_row = None if self.goal_key is None else self._goal_row(self._read_goal(tensordict, batch))
+        inpaint = self._inpainter(known, goal_row)
 
         length = self.history_length + self.horizon
         generator = self._get_generator()
@@ -417,7 +549,9 @@ class TrajectoryPlanner(TensorDictModuleBase):
             if deterministic
             else torch.randn(shape, generator=generator, device=self.device)
         )
-        denoiser = self._compiled if self._compiled is not None else self.denoiser
+        denoiser = self._network()
+        if self.compiled and self.device.type == "cuda":
+            torch.compiler.cudagraph_mark_step_begin()  # a new plan: CUDA graphs may reuse the last plan's buffers
         with torch.no_grad():
             plan = self.sampler(
                 denoiser,
@@ -427,10 +561,11 @@ class TrajectoryPlanner(TensorDictModuleBase):
                 inpaint=inpaint,
                 generator=generator,
                 **({"deterministic": True} if deterministic else {}),
+                **({} if self.validate_args else {"validate_args": False}),  # the sampler's own finite check
             )
             action = self._actions(known[:, -1], plan)
-        if not bool(torch.isfinite(action).all()):
-            raise ValueError("The planner produced a non-finite action (check the networks' weights and inputs).")
+        if self.validate_args:
+            self._check_action(action)
         action = self._clamp(action)
         tensordict.set(self.action_key, action.reshape(*batch_shape, *action.shape[1:]))
         if self.return_plan:
@@ -438,18 +573,38 @@ class TrajectoryPlanner(TensorDictModuleBase):
             tensordict.set(self.plan_key, plan_env.reshape(*batch_shape, self.horizon, self.obs_dim))
         return tensordict
 
-    def _goal_row(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
-        goal = get_entry(tensordict, self.goal_key).to(self.device, torch.float32).reshape(batch, -1)
-        check_finite(f"{self.goal_key!r}", goal)
+    # ---------------------------------------------------------------- the tensor maths (shared with the export)
+    def _repad(self, history: torch.Tensor, step_count: torch.Tensor) -> torch.Tensor:
+        """Rows of ``history [B, C+1, D]`` before the episode start repeat the first real row (``step_count [B]``)."""
+        rows = torch.arange(self.history_length + 1, device=history.device)
+        index = torch.maximum(rows, (self.history_length - step_count).clamp(min=0)[:, None])
+        index = index.clamp(max=self.history_length)
+        return history.gather(-2, index[:, :, None].expand_as(history))
+
+    def _goal_row(self, goal: torch.Tensor) -> torch.Tensor:
+        """The normalised last plan row ``[B, 1, D]`` from a goal ``[B, goal_dim]`` (other dimensions 0)."""
+        batch = goal.shape[0]
         dims = self.goal_dims if self.goal_dims is not None else list(range(goal.shape[-1]))
         if len(dims) != goal.shape[-1] or max(dims) >= self.obs_dim:
             raise ValueError(
                 f"{self.goal_key!r} of size {goal.shape[-1]} does not match goal_dims {dims} of a "
                 f"{self.obs_dim}-d state."
             )
-        row = torch.zeros(batch, self.obs_dim, device=self.device)
+        row = torch.zeros(batch, self.obs_dim, device=goal.device)
         row[:, dims] = goal
         return self.normalizer.normalize(row)[:, None]
+
+    @staticmethod
+    def _inpainter(known: torch.Tensor, goal_row: torch.Tensor | None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``x -> x`` with the normalised history ``known`` in rows ``0..C`` (and the goal in the last row)."""
+
+        def inpaint(x: torch.Tensor) -> torch.Tensor:
+            x = inpaint_history(x, known)
+            if goal_row is not None:
+                x = torch.cat([x[:, :-1], goal_row], dim=1)
+            return x
+
+        return inpaint
 
     def _actions(self, current: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
         """``a_k = h(observed s_k, planned s_{k+1})``; open loop: ``[B, n, A]`` along the plan."""

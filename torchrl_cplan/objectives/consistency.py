@@ -6,14 +6,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from torchrl.objectives import LossModule
 
-from torchrl_cplan._utils import append_dims, check_finite
+from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
-from torchrl_cplan.modules.samplers import guided_denoise
-from torchrl_cplan.objectives._windows import masked_mean, read_windows, write_known
+from torchrl_cplan.modules.sampling import guided_denoise, heun_step
+from torchrl_cplan.objectives._inputs import masked_mean, read_windows, write_known
 from torchrl_cplan.objectives.edm import EDMLoss
 
 
-class GuidedConsistencyDistillationLoss(LossModule):
+class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
     """Distils a guided EDM teacher into a consistency student that takes the guidance scale w as input.
 
     Algorithm 1: ``n ~ U{1, ..., N-1}``, ``w ~ U[w_min, w_max]``, ``x_{t_{n+1}} = x0 + t_{n+1} z``; one teacher ODE
@@ -38,6 +38,8 @@ class GuidedConsistencyDistillationLoss(LossModule):
             (lambda(t_n) = 1 / (t_{n+1} - t_n), Song & Dhariwal 2023), the per-sample loss weight.
         goal_conditioned: the last row is known too (see :class:`~torchrl_cplan.objectives.EDMLoss`).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+        validate_args: check that the inputs and the loss are finite (a device sync per call); ``None``: the
+            class default (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
 
     Input keys are those of :class:`~torchrl_cplan.objectives.EDMLoss`. Output: ``loss_consistency`` and the
     metrics ``consistency_rmse`` and ``guidance_scale_mean``.
@@ -69,8 +71,10 @@ class GuidedConsistencyDistillationLoss(LossModule):
         weighting: str = "uniform",
         goal_conditioned: bool = False,
         reduction: str = "mean",
+        validate_args: bool | None = None,
     ):
         super().__init__()
+        self._init_validate_args(validate_args)
         if solver not in ("heun", "euler"):
             raise ValueError(f"solver must be 'heun' or 'euler', found {solver!r}.")
         if distance not in ("l2", "pseudo_huber"):
@@ -109,15 +113,14 @@ class GuidedConsistencyDistillationLoss(LossModule):
     def _teacher_step(self, x, t_cur, t_next, return_to_go, w, x0):
         """One guided ODE step of the teacher from ``t_cur`` to ``t_next`` (per-sample ``[*B]`` times)."""
 
-        def derivative(y, t):
-            y = self._known(y, x0)
-            return (y - guided_denoise(self.teacher_network, y, t, return_to_go, w)) / append_dims(t, y.ndim)
-
-        dt = append_dims(t_next - t_cur, x.ndim)
-        d = derivative(x, t_cur)
-        x_next = x + dt * d
-        if self.solver == "heun":
-            x_next = x + dt * (d + derivative(x_next, t_next)) / 2
+        x_next = heun_step(
+            lambda y, t: guided_denoise(self.teacher_network, y, t, return_to_go, w),
+            x,
+            t_cur,
+            t_next,
+            second_order=self.solver == "heun",
+            inpaint=lambda y: self._known(y, x0),
+        )
         return self._known(x_next, x0)
 
     def _known(self, x, x0):
@@ -149,7 +152,8 @@ class GuidedConsistencyDistillationLoss(LossModule):
             loss = (mse + self.huber_c**2).sqrt() - self.huber_c
         if self.weighting == "inverse_step":
             loss = loss / (t_next - t_n)
-        check_finite("loss_consistency", loss.detach())
+        if self.validate_args:
+            check_finite("loss_consistency", loss.detach())
         return TensorDict(
             {
                 "loss_consistency": self._reduce_loss(loss),

@@ -9,12 +9,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torchrl_cplan._utils import append_dims, check_finite
+from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import EDMPrecond
-from torchrl_cplan.objectives._windows import masked_mean, read_windows, write_known
+from torchrl_cplan.objectives._inputs import masked_mean, read_windows, write_known
 
 
-class EDMLoss(LossModule):
+class EDMLoss(ValidateArgs, LossModule):
     """Return-conditioned EDM denoising loss with classifier-free dropout (paper eq. 4, Karras et al. eq. 2).
 
     ``sigma ~ exp(N(P_mean, P_std^2))``, ``x = x0 + sigma n`` with the C history states and the current state
@@ -30,6 +30,8 @@ class EDMLoss(LossModule):
         goal_conditioned: also treat the last row as known (Diffuser's maze2d goal conditioning): it is written into
             the noisy input like the history and carries no loss, so that a planner may write a goal there.
         reduction: ``"mean"``, ``"sum"`` or ``"none"`` (keeps the batch shape).
+        validate_args: check that the inputs and the loss are finite (a device sync per call); ``None``: the
+            class default (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
 
     Input keys (see :class:`_AcceptedKeys`): ``observation [*B, C+H, obs_dim]`` (normalised states, row C the
     current state), ``return_to_go [*B, 1]`` in [0, 1], ``mask [*B, C+H]`` (bool, optional).
@@ -72,8 +74,10 @@ class EDMLoss(LossModule):
         P_std: float = 1.2,
         goal_conditioned: bool = False,
         reduction: str = "mean",
+        validate_args: bool | None = None,
     ):
         super().__init__()
+        self._init_validate_args(validate_args)
         if not 0 <= p_uncond <= 1:
             raise ValueError(f"p_uncond must be in [0, 1], found {p_uncond}.")
         if history_length < 0:
@@ -109,7 +113,8 @@ class EDMLoss(LossModule):
         squared_error = (denoised - x0) ** 2
         weight = append_dims(self.denoiser.loss_weight(sigma), x0.ndim)
         loss = masked_mean(weight * squared_error, loss_mask)
-        check_finite("loss_edm", loss.detach())
+        if self.validate_args:
+            check_finite("loss_edm", loss.detach())
         return TensorDict(
             {
                 "loss_edm": self._reduce_loss(loss),

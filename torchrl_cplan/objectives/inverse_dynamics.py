@@ -8,16 +8,18 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torchrl_cplan._utils import check_finite, check_trailing_shape, get_entry
+from torchrl_cplan._utils import ValidateArgs, check_finite, check_trailing_shape, get_entry
 from torchrl_cplan.modules.inverse_dynamics import InverseDynamics
 
 
-class InverseDynamicsLoss(LossModule):
+class InverseDynamicsLoss(ValidateArgs, LossModule):
     """Mean squared error between the dataset action and ``h(s, s')``, averaged over action dimensions.
 
     Args:
         inverse_dynamics: an :class:`InverseDynamics` model.
         reduction: ``"mean"``, ``"sum"`` or ``"none"`` (keeps the batch shape).
+        validate_args: check that the inputs are finite (a device sync per call); ``None``: the class default
+            (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
 
     Input keys: ``observation [*B, obs_dim]``, ``("next", "observation") [*B, obs_dim]`` (normalised states) and
     ``action [*B, action_dim]``. Output: ``loss_inverse_dynamics`` and the metric ``action_mae``.
@@ -49,8 +51,11 @@ class InverseDynamicsLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, inverse_dynamics: InverseDynamics, *, reduction: str = "mean"):
+    def __init__(
+        self, inverse_dynamics: InverseDynamics, *, reduction: str = "mean", validate_args: bool | None = None
+    ):
         super().__init__()
+        self._init_validate_args(validate_args)
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', found {reduction!r}.")
         self.inverse_dynamics = inverse_dynamics
@@ -65,23 +70,28 @@ class InverseDynamicsLoss(LossModule):
     def out_keys(self) -> list[str]:
         return ["loss_inverse_dynamics", "action_mae"]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
-        obs = get_entry(tensordict, keys.observation)
-        next_obs = get_entry(tensordict, keys.next_observation)
-        action = get_entry(tensordict, keys.action)
-        model = self.inverse_dynamics
-        check_trailing_shape(f"{keys.observation!r}", obs, (model.obs_dim,))
-        check_trailing_shape(f"{keys.next_observation!r}", next_obs, (model.obs_dim,))
-        check_trailing_shape(f"{keys.action!r}", action, (model.action_dim,))
-        if not (obs.shape[:-1] == next_obs.shape[:-1] == action.shape[:-1]):
+    def _read(self, tensordict: TensorDictBase):
+        """``(s, s', a)`` read and checked: trailing sizes, equal batch shapes, finite values (``validate_args``)."""
+        keys, model = self.tensor_keys, self.inverse_dynamics
+        entries = {
+            keys.observation: model.obs_dim,
+            keys.next_observation: model.obs_dim,
+            keys.action: model.action_dim,
+        }
+        values = [get_entry(tensordict, key) for key in entries]
+        for (key, size), value in zip(entries.items(), values):
+            check_trailing_shape(f"{key!r}", value, (size,))
+            if self.validate_args:
+                check_finite(f"{key!r}", value)
+        if len({v.shape[:-1] for v in values}) > 1:
             raise ValueError(
-                f"Batch shapes differ: {keys.observation!r} {list(obs.shape)}, {keys.next_observation!r} "
-                f"{list(next_obs.shape)}, {keys.action!r} {list(action.shape)}."
+                "Batch shapes differ: " + ", ".join(f"{k!r} {list(v.shape)}" for k, v in zip(entries, values)) + "."
             )
-        for name, value in ((keys.observation, obs), (keys.next_observation, next_obs), (keys.action, action)):
-            check_finite(f"{name!r}", value)
-        error = model(obs, next_obs) - action.to(obs.dtype)
+        return values
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs, next_obs, action = self._read(tensordict)
+        error = self.inverse_dynamics(obs, next_obs) - action.to(obs.dtype)
         loss = error.pow(2).mean(-1)
         return TensorDict(
             {"loss_inverse_dynamics": self._reduce_loss(loss), "action_mae": error.detach().abs().mean()},

@@ -1,18 +1,12 @@
-"""Training helpers for the examples: EMA of weights, exact-resume state, loggers, distributed set-up."""
+"""Deprecated: renamed :mod:`torchrl_cplan.training` (it holds the training loop and its helpers)."""
 
-from torchrl_cplan.trainers.distributed import DistributedContext, init_distributed, parameters_fingerprint
-from torchrl_cplan.trainers.ema import ExponentialMovingAverage
-from torchrl_cplan.trainers.logging import make_logger, wandb_mode
-from torchrl_cplan.trainers.state import capture_rng_state, restore_rng_state, warmup_schedule
+import warnings
 
-__all__ = [
-    "DistributedContext",
-    "ExponentialMovingAverage",
-    "capture_rng_state",
-    "init_distributed",
-    "make_logger",
-    "parameters_fingerprint",
-    "restore_rng_state",
-    "wandb_mode",
-    "warmup_schedule",
-]
+from torchrl_cplan.training import *  # noqa: F401,F403
+from torchrl_cplan.training import __all__  # noqa: F401
+
+warnings.warn(
+    "torchrl_cplan.trainers is deprecated: import from torchrl_cplan.training.",
+    DeprecationWarning,
+    stacklevel=2,
+)

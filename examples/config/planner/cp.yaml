@@ -3,3 +3,4 @@ method: cp
 num_steps: 2
 guidance_scale: 1.0
 target_return: 1.0     # normalised return-to-go condition
+compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_cplan.trainers import (
+from torchrl_cplan.training import (
     ExponentialMovingAverage,
     capture_rng_state,
     make_logger,
@@ -141,3 +141,73 @@ class TestLoggers:
     def test_unknown_backend(self, tmp_path):
         with pytest.raises(ValueError, match="backend"):
             make_logger("mlflowz", str(tmp_path), "x")
+
+
+class TestGradientSteps:
+    def make(self):
+        from torchrl_cplan.training import make_optimizer, optimizer_step
+
+        torch.manual_seed(0)
+        net = nn.Linear(2, 1)
+        optimizer, scheduler = make_optimizer(net.parameters(), lr=0.1, warmup_steps=0)
+
+        def update():
+            loss = (net(torch.ones(4, 2)) - 3.0).pow(2).mean()
+            return {"train/loss": loss.detach(), "train/grad_norm": optimizer_step(loss, optimizer, scheduler)}
+
+        return net, update
+
+    def test_cadence_and_resume_step(self):
+        from torchrl_cplan.training import gradient_steps
+
+        _, update = self.make()
+        logged, saved = [], []
+        step, interrupted = gradient_steps(
+            update,
+            step=3,
+            total_steps=12,
+            log_every=4,
+            checkpoint_every=5,
+            on_log=lambda s, m: logged.append((s, sorted(m))),
+            on_checkpoint=saved.append,
+            progress=False,
+        )
+        assert (step, interrupted) == (12, False)
+        assert [s for s, _ in logged] == [4, 8, 12]  # and the last step, always
+        assert logged[0][1] == ["time/steps_per_second", "train/grad_norm", "train/loss"]
+        assert saved == [5, 10]  # the final checkpoint is the caller's
+
+    def test_loss_goes_down_and_metrics_are_floats(self):
+        from torchrl_cplan.training import gradient_steps
+
+        _, update = self.make()
+        losses = []
+        gradient_steps(
+            update,
+            step=0,
+            total_steps=30,
+            log_every=1,
+            on_log=lambda s, m: losses.append(m["train/loss"]),
+            progress=False,
+        )
+        assert all(isinstance(v, float) for v in losses) and losses[-1] < 0.1 * losses[0]
+
+    def test_a_signal_stops_between_two_steps(self):
+        import os
+        import signal
+
+        from torchrl_cplan.training import gradient_steps
+
+        _, inner = self.make()
+        calls = []
+
+        def update():
+            calls.append(1)
+            if len(calls) == 3:
+                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C during the third step
+            return inner()
+
+        previous = signal.getsignal(signal.SIGINT)
+        step, interrupted = gradient_steps(update, step=0, total_steps=100, log_every=50, progress=False)
+        assert (step, interrupted, len(calls)) == (3, True, 3)  # the third step is finished, no fourth starts
+        assert signal.getsignal(signal.SIGINT) is previous  # the handler is put back

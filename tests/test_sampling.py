@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_cplan import consistency_sampler, consistency_times, heun_sampler, karras_sigmas
-from torchrl_cplan.modules import guided_denoise, inpaint_history
+from torchrl_cplan.modules import guided_denoise, heun_step, inpaint_history, to_d
 
 SD = 0.5
 
@@ -29,6 +29,57 @@ class CountingDenoiser:
             drop_mask = torch.full(x.shape[:1], return_to_go is None)
         scale = torch.where(drop_mask, torch.tensor(self.uncond), torch.tensor(self.cond))
         return x * scale[:, None, None]
+
+
+class TestHeunStep:
+    def exact(self, x, t_cur, t_next):
+        # the probability-flow ODE of N(0, SD^2 I): x(t) = x(t0) sqrt((t^2 + SD^2) / (t0^2 + SD^2))
+        return x * math.sqrt((t_next**2 + SD**2) / (t_cur**2 + SD**2))
+
+    def test_to_d_is_the_ode_derivative(self):
+        x = torch.randn(3, 4, 2, dtype=torch.float64)
+        sigma = torch.tensor([0.1, 1.0, 10.0], dtype=torch.float64)
+        expected = x * sigma[:, None, None] / (sigma[:, None, None] ** 2 + SD**2)
+        torch.testing.assert_close(to_d(x, sigma, gaussian_denoiser(x, sigma)), expected)
+
+    @pytest.mark.parametrize("second_order,order", [(True, 3), (False, 2)])
+    def test_local_error_order(self, second_order, order):
+        # the local error of one step of size h is O(h^(p + 1)): Heun p = 2, Euler p = 1
+        x = torch.ones(1, 1, 1, dtype=torch.float64)
+        denoise = gaussian_denoiser
+        errors = []
+        for h in (0.2, 0.1):
+            out = heun_step(denoise, x, 1.0, 1.0 - h, second_order=second_order)
+            errors.append((out - self.exact(x, 1.0, 1.0 - h)).abs().item())
+        assert math.log2(errors[0] / errors[1]) == pytest.approx(order, abs=0.3)
+
+    def test_per_sample_times_equal_scalar_times(self):
+        x = torch.randn(3, 5, 2, dtype=torch.float64)
+        t_cur = torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+        t_next = torch.tensor([1.5, 0.4, 0.1], dtype=torch.float64)
+        batched = heun_step(gaussian_denoiser, x, t_cur, t_next)
+        for i in range(3):
+            one = heun_step(gaussian_denoiser, x[i : i + 1], float(t_cur[i]), float(t_next[i]))
+            torch.testing.assert_close(batched[i : i + 1], one)
+
+    @pytest.mark.parametrize("second_order,calls", [(True, 2), (False, 1)])
+    def test_inpaints_every_denoiser_input(self, second_order, calls):
+        inputs = []
+
+        def denoise(y, t):
+            inputs.append(y.clone())
+            return gaussian_denoiser(y, t)
+
+        known = torch.zeros(1, 2, 3)
+        heun_step(
+            denoise,
+            torch.randn(1, 6, 3),
+            1.0,
+            0.5,
+            second_order=second_order,
+            inpaint=lambda y: inpaint_history(y, known),
+        )
+        assert len(inputs) == calls and all(torch.equal(y[:, :2], known) for y in inputs)
 
 
 class TestHeunSampler:

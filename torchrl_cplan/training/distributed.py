@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistributedContext", "init_distributed", "parameters_fingerprint"]
+__all__ = ["DistributedContext", "check_replicas", "init_distributed", "parameters_fingerprint"]
 
 
 @dataclass
@@ -74,3 +74,23 @@ def parameters_fingerprint(module: torch.nn.Module) -> torch.Tensor:
     """A float64 vector ``[2]`` (sum and sum of squares of all parameters), cheap to compare across ranks."""
     flat = torch.cat([p.detach().double().flatten() for p in module.parameters()])
     return torch.stack([flat.sum(), (flat * flat).sum()])
+
+
+def check_replicas(module: torch.nn.Module, ctx: DistributedContext, path: str | os.PathLike | None = None) -> list:
+    """Gathers every rank's :func:`parameters_fingerprint`, writes them to ``path`` (rank 0) and raises a
+    ``RuntimeError`` if the replicas' weights differ (data parallelism must keep them identical)."""
+    import json
+    from pathlib import Path
+
+    local = parameters_fingerprint(module).to(ctx.device)
+    if not ctx.enabled:
+        return [local.tolist()]
+    gathered = [torch.zeros_like(local) for _ in range(ctx.world_size)]
+    dist.all_gather(gathered, local)
+    rows = [g.tolist() for g in gathered]
+    if ctx.is_main and path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps({"world_size": ctx.world_size, "fingerprints": rows}))
+    if any(r != rows[0] for r in rows):
+        raise RuntimeError(f"The {ctx.world_size} replicas' weights differ: {rows}.")
+    return rows

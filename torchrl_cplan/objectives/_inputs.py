@@ -6,11 +6,12 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_cplan._utils import check_finite, check_trailing_shape, get_entry
-from torchrl_cplan.modules.samplers import inpaint_history
+from torchrl_cplan.modules.sampling import inpaint_history
 
 
 def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
-    """Returns ``(x0 [*B, L, D], return_to_go [*B, 1], loss_mask [*B, L])`` with shapes and values checked.
+    """Returns ``(x0 [*B, L, D], return_to_go [*B, 1], loss_mask [*B, L])`` with shapes checked (and the values
+    finite, when ``loss.validate_args``).
 
     ``loss_mask`` is the per-step ``mask`` (all True when absent) with the known rows switched off: the history
     rows ``0..C`` and, for a goal-conditioned loss, the last row.
@@ -31,8 +32,9 @@ def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
             f"{keys.observation!r} has {length} rows: it needs more than history_length + 1 = "
             f"{loss.history_length + 1} (C history rows, the current state and at least one planned state)."
         )
-    check_finite(f"{keys.observation!r}", x0)
-    check_finite(f"{keys.return_to_go!r}", return_to_go)
+    if loss.validate_args:
+        check_finite(f"{keys.observation!r}", x0)
+        check_finite(f"{keys.return_to_go!r}", return_to_go)
     mask = tensordict.get(keys.mask, default=None)
     if mask is None:
         mask = torch.ones(x0.shape[:-1], dtype=torch.bool, device=x0.device)

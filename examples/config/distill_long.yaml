@@ -1,0 +1,57 @@
+# Stage 2: guided consistency distillation of the student from a stage-1 checkpoint (Algorithm 1), long preset.
+# The long preset: the cpu preset's networks and batch, trained for a converged run on 2 cores (hours,
+# resumable; benchmarks/scores.py --until-plateau stops each stage on the evaluation seed). Float32: with
+# train.amp=true (bf16 autocast, 1.2-1.3x here) hopper-medium-expert seed 0 scored DD N = 20 42.3 / 51.4 at 10k / 20k
+# steps (10 episodes each) where a float32 run had scored 57.1 / 89.6 (docs/results.md).
+#   python examples/distill.py --config-name distill_long teacher_checkpoint=runs/teacher/X/checkpoint.pt
+defaults:
+  - logger: csv
+  - _self_
+
+stage: distill
+preset: long
+seed: 0
+device: auto
+num_threads: null
+run_dir: runs/${stage}/${now:%Y%m%d-%H%M%S}
+teacher_checkpoint: ???   # a stage-1 checkpoint; the network, data, normaliser and returns come from it
+dataset:
+  datasets_root: null     # null: the one recorded in the checkpoint (or Minari's default)
+  cache_root: null
+
+replay_buffer:            # windows of the teacher's C, H, discount and normaliser (from its checkpoint)
+  batch_size: 256
+
+loss:                     # Algorithm 1
+  num_scales: 40                  # N of the Karras grid (eq. 2)
+  guidance_scale_min: 0.0         # w ~ U[w_min, w_max]
+  guidance_scale_max: 1.0
+  solver: heun                    # teacher ODE step: heun | euler
+  distance: l2                    # l2 | pseudo_huber
+  weighting: uniform              # uniform (lambda = 1) | inverse_step (1 / (t_{n+1} - t_n), iCT)
+  target_ema: 0.95                # mu of the target network theta^- (SoftUpdate eps)
+  goal_conditioned: null          # null: as the teacher was trained
+
+optim:
+  name: adam
+  lr: 1.0e-4
+  weight_decay: 0.0
+  warmup_steps: 100
+  grad_clip: 1.0
+  ema_decay: 0.99
+
+train:
+  steps: 8000
+  amp: false
+  compile: false
+  checkpoint_every: 500
+
+checkpoint:
+  path: ${run_dir}/checkpoint.pt
+  resume: false
+
+hydra:
+  run: {dir: "${run_dir}"}
+  sweep: {dir: "${run_dir}", subdir: "${hydra.job.num}"}
+  job: {chdir: false}
+  output_subdir: .hydra

@@ -1,0 +1,55 @@
+# Stage 2: guided consistency distillation of the student from a stage-1 checkpoint (Algorithm 1), paper preset.
+# The paper's appendix: Adam lr 1e-4, batch 512, 2e5 steps, p = 0.25, H = 32, C = 8, N = 2, w in [0, 1],
+# Decision Diffuser's U-Net (dim 128, dim_mults (1, 4, 8)).
+#   python examples/distill.py --config-name distill_paper teacher_checkpoint=runs/teacher/X/checkpoint.pt
+defaults:
+  - logger: csv
+  - _self_
+
+stage: distill
+preset: paper
+seed: 0
+device: auto
+num_threads: null
+run_dir: runs/${stage}/${now:%Y%m%d-%H%M%S}
+teacher_checkpoint: ???   # a stage-1 checkpoint; the network, data, normaliser and returns come from it
+dataset:
+  datasets_root: null     # null: the one recorded in the checkpoint (or Minari's default)
+  cache_root: null
+
+replay_buffer:            # windows of the teacher's C, H, discount and normaliser (from its checkpoint)
+  batch_size: 512
+
+loss:                     # Algorithm 1
+  num_scales: 40                  # N of the Karras grid (eq. 2)
+  guidance_scale_min: 0.0         # w ~ U[w_min, w_max]
+  guidance_scale_max: 1.0
+  solver: heun                    # teacher ODE step: heun | euler
+  distance: l2                    # l2 | pseudo_huber
+  weighting: uniform              # uniform (lambda = 1) | inverse_step (1 / (t_{n+1} - t_n), iCT)
+  target_ema: 0.95                # mu of the target network theta^- (SoftUpdate eps)
+  goal_conditioned: null          # null: as the teacher was trained
+
+optim:
+  name: adam
+  lr: 1.0e-4
+  weight_decay: 0.0
+  warmup_steps: 0
+  grad_clip: 1.0
+  ema_decay: 0.999
+
+train:
+  steps: 200000
+  amp: false
+  compile: false
+  checkpoint_every: 10000
+
+checkpoint:
+  path: ${run_dir}/checkpoint.pt
+  resume: false
+
+hydra:
+  run: {dir: "${run_dir}"}
+  sweep: {dir: "${run_dir}", subdir: "${hydra.job.num}"}
+  job: {chdir: false}
+  output_subdir: .hydra

@@ -1,0 +1,67 @@
+# Stage 1: the EDM teacher and the inverse dynamics model (eq. 4), paper preset (the presets: train_teacher.yaml,
+# train_teacher_long.yaml, train_teacher_paper.yaml, chosen with --config-name; every value is where it takes effect).
+# The paper's appendix: Adam lr 1e-4, batch 512, 2e5 steps, p = 0.25, H = 32, C = 8, N = 2, w in [0, 1],
+# Decision Diffuser's U-Net (dim 128, dim_mults (1, 4, 8)).
+#   python examples/train_teacher.py --config-name train_teacher_paper env=hopper-medium-expert
+#   python examples/train_teacher.py --config-name train_teacher_paper run_dir=runs/teacher/X checkpoint.resume=true
+defaults:
+  - env: pointmaze-umaze   # the data and its environment: examples/config/env/<name>.yaml
+  - logger: csv            # csv | tensorboard | wandb | none
+  - _self_
+
+stage: teacher
+preset: paper
+seed: 0
+device: auto          # auto | cpu | cuda | cuda:<i>; under torchrun each rank takes cuda:<LOCAL_RANK>
+num_threads: null     # torch.set_num_threads
+run_dir: runs/${stage}/${now:%Y%m%d-%H%M%S}
+
+network:              # Decision Diffuser's temporal U-Net and the inverse dynamics MLP
+  dim: 128
+  dim_mults: [1, 4, 8]
+  kernel_size: 5
+  inverse_dynamics_hidden: [256, 256]
+  action_low: -1.0
+  action_high: 1.0
+  sigma_data: 0.5
+  sigma_min: 0.002
+  sigma_max: 80.0
+
+replay_buffer:        # trajectory windows [B, C + H, D] and (s, a, s') transitions of the same batch size
+  batch_size: 512
+  history_length: 8     # C
+  horizon: 32           # H
+  gamma: 0.99           # return-to-go discount
+  truncation: bootstrap # tails of truncated episodes: bootstrap | ignore
+  normalizer: gaussian  # gaussian | minmax
+
+loss:                 # eq. 4: EDM denoising loss (classifier-free dropout p) + inverse dynamics loss
+  p_uncond: 0.25
+  P_mean: -1.2
+  P_std: 1.2
+  goal_conditioned: false         # Diffuser-style: the last plan row is known (a goal written there)
+  inverse_dynamics_weight: 1.0
+
+optim:
+  name: adam          # adam | adamw
+  lr: 1.0e-4
+  weight_decay: 0.0
+  warmup_steps: 0   # linear warm-up, then constant
+  grad_clip: 1.0      # max global gradient norm (null: no clipping)
+  ema_decay: 0.999  # EMA of the weights used for sampling (0: raw weights)
+
+train:
+  steps: 200000
+  amp: false          # bf16 autocast (CPU or CUDA), float32 weights
+  compile: false      # torch.compile the networks
+  checkpoint_every: 10000
+
+checkpoint:
+  path: ${run_dir}/checkpoint.pt
+  resume: false       # continue exactly from checkpoint.path
+
+hydra:
+  run: {dir: "${run_dir}"}
+  sweep: {dir: "${run_dir}", subdir: "${hydra.job.num}"}
+  job: {chdir: false}
+  output_subdir: .hydra

@@ -1,0 +1,143 @@
+"""TorchRL evaluation environments for a checkpoint's data, and what an evaluation reads off their rollouts.
+
+A checkpoint's ``dataset`` section names the Gymnasium environment its data came from (``env.gym_id``,
+``env.gym_kwargs``) and how states were built (``goal_key``: PointMaze's goal appended to the state).
+:func:`make_eval_env` builds that environment (batched), with the same states and the planner's transforms;
+:func:`max_episode_steps` is its registered time limit; :func:`first_episode_returns` reads the return of each
+environment's first episode off ``[E, T]`` rollouts.
+
+Examples:
+    >>> from torchrl_cplan import TrajectoryPlanner  # doctest: +SKIP
+    >>> from torchrl_cplan.checkpoint import load_checkpoint  # doctest: +SKIP
+    >>> planner = TrajectoryPlanner.from_checkpoint("runs/distill/x/checkpoint.pt")  # doctest: +SKIP
+    >>> dataset = load_checkpoint("runs/distill/x/checkpoint.pt")["dataset"]  # doctest: +SKIP
+    >>> with eval_env(dataset, planner, num_envs=10) as env:  # doctest: +SKIP
+    ...     rollout = env.rollout(max_episode_steps(dataset), planner, break_when_any_done=False)
+    >>> returns, success = first_episode_returns(rollout)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+from functools import partial
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+__all__ = [
+    "eval_env",
+    "first_episode_mask",
+    "first_episode_returns",
+    "make_eval_env",
+    "make_gym_env",
+    "max_episode_steps",
+]
+
+
+def _register(gym_id: str) -> None:
+    if gym_id.startswith("PointMaze"):
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+
+
+def max_episode_steps(dataset: Mapping) -> int:
+    """The registered time limit of the environment a checkpoint's ``dataset`` section names."""
+    import gymnasium as gym
+
+    gym_id = _gym_id(dataset)
+    _register(gym_id)
+    return int(gym.spec(gym_id).max_episode_steps)
+
+
+def _gym_id(dataset: Mapping) -> str:
+    gym_id = (dataset.get("env") or {}).get("gym_id")
+    if not gym_id:
+        raise ValueError("The checkpoint's dataset section names no environment (dataset.env.gym_id).")
+    return gym_id
+
+
+def make_gym_env(gym_id: str, gym_kwargs: Mapping | None = None, max_episode_steps: int | None = None, device="cpu"):
+    """One TorchRL ``GymEnv`` (PointMaze's ids registered first, with private copies of its maze files)."""
+    from torchrl.envs import GymEnv
+
+    kwargs = dict(gym_kwargs or {})
+    if max_episode_steps:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
+    if gym_id.startswith("PointMaze"):
+        from torchrl_cplan.data.generation.maze import private_maze_files  # registers the PointMaze ids
+
+        with private_maze_files():
+            return GymEnv(gym_id, device=device, **kwargs)
+    return GymEnv(gym_id, device=device, **kwargs)
+
+
+def make_eval_env(
+    dataset: Mapping,
+    planner: Any = None,
+    *,
+    num_envs: int = 1,
+    parallel: bool = False,
+    max_episode_steps: int | None = None,
+    device="cpu",
+):
+    """The evaluation environment of a checkpoint's ``dataset`` section, batched, with the planner's transforms.
+
+    ``SerialEnv`` (or ``ParallelEnv``) of ``num_envs`` Gym environments, float32 observations, the goal appended
+    to the state when the data was goal-augmented (``goal_key``), then ``planner.make_env_transforms()`` (none
+    when ``planner`` is ``None``, e.g. for a policy that reads ``observation`` only).
+
+    Raises:
+        ValueError: the section names no environment, or the environment's state size differs from the
+            planner's (or, without a planner, from the section's ``obs_dim``).
+    """
+    from torchrl.envs import CatTensors, Compose, DoubleToFloat, ParallelEnv, SerialEnv, TransformedEnv
+
+    gym_id = _gym_id(dataset)
+    gym_kwargs = (dataset.get("env") or {}).get("gym_kwargs") or {}
+    make = partial(make_gym_env, gym_id, gym_kwargs, max_episode_steps, "cpu")
+    base = (ParallelEnv if parallel else SerialEnv)(num_envs, make) if num_envs > 1 else make()
+    transforms = [DoubleToFloat()]
+    goal_key = dataset.get("goal_key")
+    if goal_key:
+        transforms.append(CatTensors(["observation", goal_key], "observation", del_keys=False, sort=False))
+    env = TransformedEnv(base, Compose(*transforms))
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    expected = planner.obs_dim if planner is not None else dataset.get("obs_dim")
+    if expected is not None and obs_dim != int(expected):
+        env.close()
+        raise ValueError(
+            f"Environment {gym_id!r} gives {obs_dim}-d states (goal_key={goal_key!r}), "
+            f"the checkpoint's networks take {expected}-d states."
+        )
+    if planner is not None:
+        env.append_transform(planner.make_env_transforms())
+    return env.to(device) if str(device) != "cpu" else env
+
+
+@contextlib.contextmanager
+def eval_env(dataset: Mapping, planner: Any = None, **kwargs):
+    """:func:`make_eval_env` as a context: the environment is closed on exit (errors included), and torch's
+    thread count, which TorchRL's batched environments raise when they close, is put back to what it was."""
+    threads = torch.get_num_threads()
+    env = make_eval_env(dataset, planner, **kwargs)
+    try:
+        yield env
+    finally:
+        if not env.is_closed:  # a batched env that never started is closed already, and closing it raises
+            env.close()
+        torch.set_num_threads(threads)
+
+
+def first_episode_mask(rollout) -> torch.Tensor:
+    """``[E, T]`` bool: the steps of ``[E, T]`` rollouts up to and including each environment's first ``done``."""
+    done = rollout["next", "done"].squeeze(-1).long()
+    return (done.cumsum(-1) - done) == 0
+
+
+def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
+    """Return and success (any positive reward) of the first episode of each environment of ``[E, T]`` rollouts."""
+    first = rollout["next", "reward"].squeeze(-1) * first_episode_mask(rollout)
+    return first.sum(-1).double().numpy(), (first > 0).any(-1).numpy()
