@@ -46,7 +46,7 @@ from _common import header, write_json  # noqa: E402
 NETWORKS = {"cpu": {"dim": 32, "dim_mults": (1, 2, 4)}, "paper": {"dim": 128, "dim_mults": (1, 4, 8)}}
 OPTIONS = ("fp32", "bf16", "compile", "bf16+compile", "fused-adam")
 HISTORY, HORIZON = 8, 32
-# The optimiser of each stage as the cpu and long presets run it (examples/config/stage_preset/*_long.yaml).
+# The optimiser of each stage as the cpu and long presets run it (examples/config/{train_teacher,distill}_long.yaml).
 STAGE_OPTIM = {
     "teacher": {"lr": 1e-3, "warmup_steps": 200, "ema_decay": 0.995},
     "distill": {"lr": 1e-4, "warmup_steps": 100, "ema_decay": 0.99},

@@ -469,3 +469,14 @@ def test_student_root_follows_the_teacher_checkpoint(tmp_path):
     assert scores.student_root(tmp_path, teacher, 20) == tmp_path  # a run laid out before: its student is reused
     other = tmp_path / "teacher" / "step30.pt"
     assert scores.student_root(tmp_path, other, 30) == tmp_path / "from_teacher_step30"  # a new best: a new student
+
+
+def test_validation_overhead_smoke(tmp_path):
+    out = tmp_path / "vo.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "validation_overhead.py"), "--tiny", "--batches", "2"]
+    cmd += ["--points", "cp:2", "dd:2", "--rounds", "1", "--calls", "2", "--threads", "1", "--out", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=300, cwd=ROOT)
+    result = json.loads(out.read_text())
+    assert {"command", "machine", "versions", "entries"} <= set(result)
+    assert [(e["method"], e["num_steps"], e["batch"]) for e in result["entries"]] == [("cp", 2, 2), ("dd", 2, 2)]
+    assert all(e["ms_validate_on"] > 0 and e["ms_validate_off"] > 0 and e["calls_each"] == 2 for e in result["entries"])

@@ -239,3 +239,22 @@ def test_inpaint_history_shapes():
     assert torch.equal(out[:, :2], h) and torch.equal(out[:, 2:], x[:, 2:])
     with pytest.raises(ValueError, match="history"):
         inpaint_history(x, torch.randn(2, 2, 4))
+
+
+@pytest.mark.parametrize(
+    "old,names",
+    [
+        ("torchrl_cplan.modules.samplers", ["heun_sampler", "consistency_sampler", "guided_denoise"]),
+        ("torchrl_cplan.modules.planner_samplers", ["HeunPlanSampler", "ConsistencyPlanSampler"]),
+    ],
+)
+def test_moved_modules_are_deprecated_aliases(old, names):
+    import importlib
+    import sys
+
+    from torchrl_cplan.modules import sampling
+
+    sys.modules.pop(old, None)
+    with pytest.warns(DeprecationWarning, match="torchrl_cplan.modules.sampling"):
+        module = importlib.import_module(old)
+    assert all(getattr(module, name) is getattr(sampling, name) for name in names)

@@ -211,3 +211,15 @@ class TestGradientSteps:
         step, interrupted = gradient_steps(update, step=0, total_steps=100, log_every=50, progress=False)
         assert (step, interrupted, len(calls)) == (3, True, 3)  # the third step is finished, no fourth starts
         assert signal.getsignal(signal.SIGINT) is previous  # the handler is put back
+
+
+def test_trainers_is_a_deprecated_alias_of_training():
+    import importlib
+    import sys
+
+    import torchrl_cplan.training as training
+
+    sys.modules.pop("torchrl_cplan.trainers", None)
+    with pytest.warns(DeprecationWarning, match="torchrl_cplan.training"):
+        trainers = importlib.import_module("torchrl_cplan.trainers")
+    assert all(getattr(trainers, name) is getattr(training, name) for name in training.__all__)
