@@ -1,9 +1,9 @@
 # Stage 1: the EDM teacher and the inverse dynamics model (eq. 4), long preset (the presets: train_teacher.yaml,
 # train_teacher_long.yaml, train_teacher_paper.yaml, chosen with --config-name; every value is where it takes effect).
 # The long preset: the cpu preset's networks and batch, trained for a converged run on 2 cores (hours,
-# resumable; benchmarks/scores.py --until-plateau stops each stage on the evaluation seed). Float32: with
-# train.amp=true (bf16 autocast, 1.2-1.3x here) hopper-medium-expert seed 0 scored DD N = 20 42.3 / 51.4 at 10k / 20k
-# steps (10 episodes each) where a float32 run had scored 57.1 / 89.6 (docs/results.md).
+# resumable; benchmarks/scores.py --until-plateau stops each stage on the evaluation seed). Float32: at 20k teacher
+# steps hopper-medium-expert seed 0 scored DD N = 20 91.4 in float32 and 42.1 with train.amp=true (bf16 autocast,
+# 1.2-1.3x faster here), 50 episodes each, at equal training loss (docs/results.md).
 #   python examples/train_teacher.py --config-name train_teacher_long env=hopper-medium-expert
 #   python examples/train_teacher.py --config-name train_teacher_long run_dir=runs/teacher/X checkpoint.resume=true
 defaults:
