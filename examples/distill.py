@@ -29,7 +29,7 @@ from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
-from torchrl_cplan.training import ExponentialMovingAverage, autocast, gradient_steps, optimizer_step, restore_rng_state
+from torchrl_cplan.training import ExponentialMovingAverage, autocast, optimizer_step, restore_rng_state
 
 import utils
 
@@ -144,17 +144,8 @@ def train(cfg: DictConfig) -> str:
             "train/lr": scheduler.get_last_lr()[0],
         }
 
-    step, interrupted = gradient_steps(
-        update,
-        step=step,
-        total_steps=cfg.train.steps,
-        log_every=cfg.logger.log_every,
-        checkpoint_every=cfg.train.checkpoint_every,
-        on_log=lambda step, metrics: utils.log_metrics(logger, metrics, step),
-        on_checkpoint=lambda step: utils.write_checkpoint(cfg.checkpoint.path, payload(step), ctx),
-        desc="distill",
-        progress=ctx.is_main and cfg.logger.progress,
-        postfix=("train/loss_consistency",),
+    step, interrupted = utils.run_gradient_steps(
+        cfg, ctx, update, step=step, logger=logger, payload=payload, desc="distill", postfix=("train/loss_consistency",)
     )
     loss_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group
     gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)

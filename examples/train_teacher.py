@@ -32,7 +32,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss, TeacherObjective
-from torchrl_cplan.training import ExponentialMovingAverage, autocast, gradient_steps, optimizer_step, restore_rng_state
+from torchrl_cplan.training import ExponentialMovingAverage, autocast, optimizer_step, restore_rng_state
 
 import utils
 
@@ -147,16 +147,14 @@ def train(cfg: DictConfig) -> str:
             "train/lr": scheduler.get_last_lr()[0],
         }
 
-    step, interrupted = gradient_steps(
+    step, interrupted = utils.run_gradient_steps(
+        cfg,
+        ctx,
         update,
         step=step,
-        total_steps=cfg.train.steps,
-        log_every=cfg.logger.log_every,
-        checkpoint_every=cfg.train.checkpoint_every,
-        on_log=lambda step, metrics: utils.log_metrics(logger, metrics, step),
-        on_checkpoint=lambda step: utils.write_checkpoint(cfg.checkpoint.path, payload(step), ctx),
+        logger=logger,
+        payload=payload,
         desc="teacher",
-        progress=ctx.is_main and cfg.logger.progress,
         postfix=("train/loss", "train/loss_edm"),
     )
     model_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group

@@ -19,7 +19,13 @@ from torchrl._utils import logger as torchrl_logger
 
 from torchrl_cplan.checkpoint import load_checkpoint, model_config, save_checkpoint
 from torchrl_cplan.data import OfflineDataset, goal_augmented, load_dataset
-from torchrl_cplan.training import DistributedContext, capture_rng_state, check_replicas, init_distributed
+from torchrl_cplan.training import (
+    DistributedContext,
+    capture_rng_state,
+    check_replicas,
+    gradient_steps,
+    init_distributed,
+)
 from torchrl_cplan.training import make_logger as _make_logger
 from torchrl_cplan.training import make_optimizer as _make_optimizer
 
@@ -211,6 +217,25 @@ def write_checkpoint(path: str | os.PathLike, payload: dict, ctx: DistributedCon
     if ctx.is_main:
         save_checkpoint(path, payload)
     ctx.barrier()
+
+
+def run_gradient_steps(
+    cfg: DictConfig, ctx: DistributedContext, update, *, step: int, logger, payload, desc: str, postfix
+) -> tuple[int, bool]:
+    """:func:`torchrl_cplan.training.gradient_steps` with the config's steps, logging and checkpoint cadence: the
+    metrics go to ``logger``, ``payload(step)`` to ``checkpoint.path``. Returns ``(step, interrupted)``."""
+    return gradient_steps(
+        update,
+        step=step,
+        total_steps=cfg.train.steps,
+        log_every=cfg.logger.log_every,
+        checkpoint_every=cfg.train.checkpoint_every,
+        on_log=lambda step, metrics: log_metrics(logger, metrics, step),
+        on_checkpoint=lambda step: write_checkpoint(cfg.checkpoint.path, payload(step), ctx),
+        desc=desc,
+        progress=ctx.is_main and cfg.logger.progress,
+        postfix=postfix,
+    )
 
 
 def finish(
