@@ -86,6 +86,7 @@ def train(cfg: DictConfig) -> str:
         distance=loss_cfg.distance,
         weighting=loss_cfg.weighting,
         goal_conditioned=goal_conditioned,
+        next_state_weight=loss_cfg.get("next_state_weight", 1.0),
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
     optimizer, scheduler = utils.make_optimizer(cfg.optim, loss_module.parameters())

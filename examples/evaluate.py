@@ -54,7 +54,13 @@ class TimedPolicy:
 def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: int, device) -> dict:
     """One (method, N) point over all seeds and episodes."""
     ev = cfg.eval
-    sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))} if method == "dd" else {}
+    if method == "dd":
+        sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))}
+    else:
+        times = cfg.planner.get("times")
+        sampler_options = {} if times is None else {"times": [float(t) for t in times]}
+        if times is not None and len(times) != int(num_steps):
+            raise ValueError(f"planner.times holds {len(times)} times for N = {num_steps} steps: {list(times)}.")
     planner = TrajectoryPlanner.from_checkpoint(
         cfg.checkpoint,
         method=method,

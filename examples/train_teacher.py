@@ -81,6 +81,7 @@ def train(cfg: DictConfig) -> str:
             P_mean=cfg.loss.P_mean,
             P_std=cfg.loss.P_std,
             goal_conditioned=cfg.loss.goal_conditioned,
+            next_state_weight=cfg.loss.get("next_state_weight", 1.0),
         ),
         InverseDynamicsLoss(inverse_dynamics),
         cfg.loss.inverse_dynamics_weight,

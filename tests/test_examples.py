@@ -237,6 +237,22 @@ class TestEvaluate:
             assert Path(path).stat().st_size > 1000
         assert "consistency (CP)" in proc.stdout and "Decision Diffuser (DD)" in proc.stdout
 
+    def test_consistency_times(self, student_checkpoint, tmp_path):
+        import evaluate
+
+        small = [*COMMON, "eval.episodes=1", "eval.num_envs=1", "eval.max_episode_steps=4", "eval.plot=false"]
+        cfg = compose(
+            "evaluate", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *small, "planner.times=[80.0,1.5]"]
+        )
+        evaluate.run(cfg)
+        (row,) = json.loads((tmp_path / "results.json").read_text())["results"]
+        assert row["times"] == [80.0, 1.5] and row["network_calls_per_action"] == 2
+        cfg = compose(
+            "evaluate", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *small, "planner.times=[80.0]"]
+        )
+        with pytest.raises(ValueError, match="planner.times holds 1 times for N = 2"):
+            evaluate.run(cfg)
+
     def test_consistency_planner_needs_a_student(self, teacher_checkpoint, tmp_path):
         import evaluate
 

@@ -372,3 +372,49 @@ class TestValidateArgs:
             InverseDynamicsLoss(h)(td)  # no error
         finally:
             InverseDynamicsLoss.set_default_validate_args(True)
+
+
+class TestNextStateWeight:
+    """``next_state_weight``: the row mean puts weight w on row C + 1 (the next state) and 1 on the other planned rows,
+    normalised by the weights' sum."""
+
+    planned = H - 1  # rows C+1 .. C+H-1
+
+    def test_edm_loss_closed_form(self):
+        td = windows()
+        x0 = td["observation"]
+        rows = torch.zeros(8, C + H, dtype=torch.bool)
+        rows[:, C + 1] = True  # an error on the next-state row only
+        losses = {}
+        for w in (1.0, 10.0):
+            torch.manual_seed(0)
+            losses[w] = EDMLoss(OracleDenoiser(x0, rows), history_length=C, next_state_weight=w, reduction="none")(td)[
+                "loss_edm"
+            ]
+        # weighted mean of one erroneous row: w e / (w + P - 1) against e / P
+        ratio = 10.0 * self.planned / (10.0 + self.planned - 1)
+        torch.testing.assert_close(losses[10.0], losses[1.0] * ratio)
+
+    def test_consistency_loss_is_the_weighted_row_mean(self):
+        teacher, student = teacher_and_student()
+        td = windows(6)
+        out = {}
+        for w in (1.0, 2.0, 5.0):
+            loss = GuidedConsistencyDistillationLoss(
+                student, teacher, history_length=C, num_scales=10, next_state_weight=w, reduction="none"
+            )
+            torch.manual_seed(3)
+            out[w] = loss(td)["loss_consistency"].double()
+        # L_w = (S + (w - 1) r) / (w + P - 1) with S = P L_1 the sum of the row means and r the next-state row's
+        P = self.planned
+        S = P * out[1.0]
+        r = out[2.0] * (P + 1) - S  # from w = 2
+        torch.testing.assert_close(out[5.0], (S + 4 * r) / (P + 4))
+        assert not torch.allclose(out[5.0], out[1.0])
+
+    def test_bad_weight(self):
+        teacher, student = teacher_and_student()
+        with pytest.raises(ValueError, match="next_state_weight"):
+            EDMLoss(teacher, history_length=C, next_state_weight=0.0)
+        with pytest.raises(ValueError, match="next_state_weight"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, next_state_weight=-1.0)

@@ -31,6 +31,7 @@ loss:                     # Algorithm 1
   weighting: uniform              # uniform (lambda = 1) | inverse_step (1 / (t_{n+1} - t_n), iCT)
   target_ema: 0.95                # mu of the target network theta^- (SoftUpdate eps)
   goal_conditioned: null          # null: as the teacher was trained
+  next_state_weight: 1.0          # weight of the next-state row C+1 in the row mean (1: the paper's; authors' code: 10)
 
 optim:
   name: adam

@@ -40,6 +40,7 @@ loss:                 # eq. 4: EDM denoising loss (classifier-free dropout p) + 
   P_mean: -1.2
   P_std: 1.2
   goal_conditioned: false         # Diffuser-style: the last plan row is known (a goal written there)
+  next_state_weight: 1.0          # weight of the next-state row C+1 in the row mean (1: the paper's; authors' code: 10)
   inverse_dynamics_weight: 1.0
 
 optim:

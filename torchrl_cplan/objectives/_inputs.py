@@ -55,9 +55,35 @@ def write_known(x: torch.Tensor, x0: torch.Tensor, history_length: int, goal_con
     return x
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Per-sample mean of ``values: [*B, L, D]`` over the rows where ``mask: [*B, L]`` is True -> ``[*B]``."""
-    weights = mask.to(values.dtype).unsqueeze(-1)
+def masked_mean(values: torch.Tensor, mask: torch.Tensor, row_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-sample weighted mean of ``values: [*B, L, D]`` over the rows where ``mask: [*B, L]`` is True -> ``[*B]``.
+
+    ``row_weights: [L]`` (optional) weighs each row; the mean is normalised by the weights' sum, so that uniform
+    weights give the plain mean whatever their value.
+    """
+    weights = mask.to(values.dtype)
+    if row_weights is not None:
+        weights = weights * row_weights.to(values.dtype)
+    weights = weights.unsqueeze(-1)
     total = (values * weights).sum(dim=(-2, -1))
     count = weights.sum(dim=(-2, -1)) * values.shape[-1]
-    return total / count.clamp_min(1)
+    return total / count.clamp_min(1e-12)
+
+
+def next_state_row_weights(
+    length: int, history_length: int, next_state_weight: float, device: torch.device | None = None
+) -> torch.Tensor | None:
+    """Row weights ``[L]``: ``next_state_weight`` on row ``C + 1`` (the next state, the one the inverse dynamics
+    reads) and 1 elsewhere; ``None`` when the weight is 1 (the plain mean)."""
+    if next_state_weight == 1.0:
+        return None
+    weights = torch.ones(length, device=device)
+    weights[history_length + 1] = next_state_weight
+    return weights
+
+
+def check_next_state_weight(next_state_weight: float) -> float:
+    next_state_weight = float(next_state_weight)
+    if not next_state_weight > 0:
+        raise ValueError(f"next_state_weight must be > 0, found {next_state_weight}.")
+    return next_state_weight

@@ -9,7 +9,13 @@ from torchrl.objectives import LossModule
 from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
 from torchrl_cplan.modules.sampling import guided_denoise, heun_step
-from torchrl_cplan.objectives._inputs import masked_mean, read_windows, write_known
+from torchrl_cplan.objectives._inputs import (
+    check_next_state_weight,
+    masked_mean,
+    next_state_row_weights,
+    read_windows,
+    write_known,
+)
 from torchrl_cplan.objectives.edm import EDMLoss
 
 
@@ -37,6 +43,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         weighting: ``"uniform"`` (lambda = 1, the paper's and Song et al. 2023's CD) or ``"inverse_step"``
             (lambda(t_n) = 1 / (t_{n+1} - t_n), Song & Dhariwal 2023), the per-sample loss weight.
         goal_conditioned: the last row is known too (see :class:`~torchrl_cplan.objectives.EDMLoss`).
+        next_state_weight: the weight of the next-state row ``C + 1`` (the one the inverse dynamics reads) in the
+            row mean of the distance; 1 (the default, the paper's) is the plain mean, the authors' code uses 10.
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
         validate_args: check that the inputs and the loss are finite (a device sync per call); ``None``: the
             class default (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
@@ -70,11 +78,13 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         huber_c: float = 0.00054,
         weighting: str = "uniform",
         goal_conditioned: bool = False,
+        next_state_weight: float = 1.0,
         reduction: str = "mean",
         validate_args: bool | None = None,
     ):
         super().__init__()
         self._init_validate_args(validate_args)
+        self.next_state_weight = check_next_state_weight(next_state_weight)
         if solver not in ("heun", "euler"):
             raise ValueError(f"solver must be 'heun' or 'euler', found {solver!r}.")
         if distance not in ("l2", "pseudo_huber"):
@@ -145,7 +155,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
                 target = self.student_network(x_hat, t_n, return_to_go=return_to_go, guidance_scale=w)
         with self.student_network_params.to_module(self.student_network):
             prediction = self.student_network(x_next, t_next, return_to_go=return_to_go, guidance_scale=w)
-        mse = masked_mean((prediction - target) ** 2, loss_mask)
+        rows = next_state_row_weights(x0.shape[-2], self.history_length, self.next_state_weight, x0.device)
+        mse = masked_mean((prediction - target) ** 2, loss_mask, rows)
         if self.distance == "l2":
             loss = mse
         else:

@@ -11,7 +11,13 @@ from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import EDMPrecond
-from torchrl_cplan.objectives._inputs import masked_mean, read_windows, write_known
+from torchrl_cplan.objectives._inputs import (
+    check_next_state_weight,
+    masked_mean,
+    next_state_row_weights,
+    read_windows,
+    write_known,
+)
 
 
 class EDMLoss(ValidateArgs, LossModule):
@@ -29,6 +35,8 @@ class EDMLoss(ValidateArgs, LossModule):
         P_mean, P_std: the log-normal training noise distribution.
         goal_conditioned: also treat the last row as known (Diffuser's maze2d goal conditioning): it is written into
             the noisy input like the history and carries no loss, so that a planner may write a goal there.
+        next_state_weight: the weight of the next-state row ``C + 1`` (the one the inverse dynamics reads) in the
+            row mean; 1 (the default, the paper's) is the plain mean, the authors' code uses 10.
         reduction: ``"mean"``, ``"sum"`` or ``"none"`` (keeps the batch shape).
         validate_args: check that the inputs and the loss are finite (a device sync per call); ``None``: the
             class default (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
@@ -73,11 +81,13 @@ class EDMLoss(ValidateArgs, LossModule):
         P_mean: float = -1.2,
         P_std: float = 1.2,
         goal_conditioned: bool = False,
+        next_state_weight: float = 1.0,
         reduction: str = "mean",
         validate_args: bool | None = None,
     ):
         super().__init__()
         self._init_validate_args(validate_args)
+        self.next_state_weight = check_next_state_weight(next_state_weight)
         if not 0 <= p_uncond <= 1:
             raise ValueError(f"p_uncond must be in [0, 1], found {p_uncond}.")
         if history_length < 0:
@@ -112,7 +122,8 @@ class EDMLoss(ValidateArgs, LossModule):
         denoised = self.denoiser(x, sigma, return_to_go=return_to_go, drop_mask=drop_mask)
         squared_error = (denoised - x0) ** 2
         weight = append_dims(self.denoiser.loss_weight(sigma), x0.ndim)
-        loss = masked_mean(weight * squared_error, loss_mask)
+        rows = next_state_row_weights(x0.shape[-2], self.history_length, self.next_state_weight, x0.device)
+        loss = masked_mean(weight * squared_error, loss_mask, rows)
         if self.validate_args:
             check_finite("loss_edm", loss.detach())
         return TensorDict(

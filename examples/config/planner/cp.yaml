@@ -1,6 +1,7 @@
 # The consistency planner (student, N consistency steps, the guidance scale w as its input).
 method: cp
 num_steps: 2
+times: null           # the N step times t_N > ... (null: evenly spaced indices of the 40-scale Karras grid)
 guidance_scale: 1.0
 target_return: 1.0     # normalised return-to-go condition
 compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}
