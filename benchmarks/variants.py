@@ -57,6 +57,8 @@ def distillation_settings(checkpoint: str | Path, summary: dict) -> dict:
         "weighting": cfg["loss"].get("weighting", "uniform"),
         "lr": float(cfg["optim"]["lr"]),
         "num_scales": int(cfg["loss"]["num_scales"]),
+        "target_ema": float(cfg["loss"].get("target_ema", 0.95)),
+        "next_state_weight": float(cfg["loss"].get("next_state_weight", 1.0)),
         "teacher_checkpoint": _display(cfg["teacher_checkpoint"]),
     }
 
@@ -73,6 +75,8 @@ def rows(summary: dict, method: str) -> list[dict]:
             "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]],
             "steps": r["num_steps"],
             **{k: r[k] for k in SCORE_KEYS},
+            "normalized_score_stderr": r["normalized_score_std"] / r["episodes"] ** 0.5,
+            **({"times": r["times"]} if r.get("times") is not None else {}),
         }
         for r in summary["results"]
         if r["method"] == method
@@ -133,7 +137,7 @@ def main(argv=None) -> dict:
     for e in payload["entries"]:
         print(
             f"{e['variant']:60s} {e['distill_steps']:6d} CP N={e['steps']}: "
-            f"{e['normalized_score_mean']:5.1f} ± {e['normalized_score_std']:4.1f}"
+            f"{e['normalized_score_mean']:5.1f} ± {e['normalized_score_stderr']:4.1f} (s.e.)"
         )
     return payload
 

@@ -375,6 +375,9 @@ def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
     assert json.loads(out.read_text()) == payload and {"command", "machine", "versions"} <= set(payload)
     got = {(e["variant"], e["steps"]): (e["distance"], e["lr"], e["distill_steps"]) for e in payload["entries"]}
     assert got[("L2", 2)] == ("l2", 3e-4, 2000) and got[("pseudo-Huber", 1)] == ("pseudo_huber", 1e-4, 4000)
+    entry = payload["entries"][0]
+    assert entry["target_ema"] == 0.95 and entry["next_state_weight"] == 1.0  # the defaults of older checkpoints
+    assert entry["normalized_score_stderr"] == pytest.approx(5.0 / 20**0.5)
     assert [r["planner"] for r in payload["teacher_reference"]] == ["decision_diffuser"] * 2
     with pytest.raises(ValueError, match="step 4000.*step 2000"):  # the results scored another checkpoint
         variants.collect([("moved", str(results("rc", b, 2000)), str(b))], None)
