@@ -74,10 +74,19 @@ def step_of(checkpoint: Path) -> int:
 
 
 def evaluate(
-    checkpoint: Path, out_dir: Path, args, cp_steps, dd_steps, episodes: int, log: Path, seed: int = 0
+    checkpoint: Path,
+    out_dir: Path,
+    args,
+    cp_steps,
+    dd_steps,
+    episodes: int,
+    log: Path,
+    seed: int = 0,
+    guidance_scale: float | None = None,
 ) -> list[dict]:
-    """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, cached
-    (a cached file with another episode count is evaluated again)."""
+    """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, at the
+    guidance scale ``guidance_scale`` (``None``: the planner config's), cached (a cached file with another episode
+    count is evaluated again)."""
     out = out_dir / "results.json"
     cached = load_json(out, {}).get("results")
     if cached and all(r["episodes"] == episodes for r in cached):
@@ -99,10 +108,32 @@ def evaluate(
             "logger=csv",
             "logger.progress=false",
             "eval.draw_plans=false",
+            *([] if guidance_scale is None else [f"planner.guidance_scale={guidance_scale}"]),
         ],
         log,
     )
     return json.loads(out.read_text())["results"]
+
+
+def guidance_dir(prefix: Path, w: float) -> Path:
+    """``prefix`` for the default w = 1 (the layout before guidance selection), ``prefix_w<w>`` otherwise."""
+    return prefix if w == 1.0 else prefix.with_name(f"{prefix.name}_w{w:g}")
+
+
+def select_guidance(checkpoint: Path, prefix: Path, method: str, scales: list[float], args, log: Path):
+    """The guidance scale of ``method`` ("cp": N = 2, "dd": N = 20) that scores best on the curve seed over
+    ``args.guidance_episodes`` episodes, and every scale's score; one scale is returned as is, unscored."""
+    if len(scales) == 1:
+        return float(scales[0]), []
+    points = []
+    for w in scales:
+        steps = ([2], []) if method == "cp" else ([], [20])
+        results = evaluate(
+            checkpoint, guidance_dir(prefix, w), args, *steps, args.guidance_episodes, log, args.curve_seed, w
+        )
+        points.append({"guidance_scale": float(w), **_score(results, args.curve_seed)})
+    best = max(points, key=lambda p: p["normalized_score_mean"])
+    return best["guidance_scale"], points
 
 
 def plateaued(curve: list[dict]) -> bool:
@@ -314,18 +345,37 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
 
-    # 4. both planners on the evaluation seed (every N of Figure 2 on --figure-task), 5. behaviour cloning
+    # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N
+    # of Figure 2 on --figure-task), 5. behaviour cloning
+    student_ckpt = root / "distill" / f"step{best_student['step']}.pt"
+    w_dd, dd_selection = select_guidance(
+        best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log
+    )
+    w_cp, cp_selection = select_guidance(
+        student_ckpt, root / f"guidance_cp_step{best_student['step']}", "cp", args.cp_guidance_scales, args, log
+    )
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    results = evaluate(best_ckpt, work / f"eval_dd_step{best['step']}", args, [], dd_steps, args.episodes, log)
+    results = evaluate(
+        best_ckpt,
+        guidance_dir(work / f"eval_dd_step{best['step']}", w_dd),
+        args,
+        [],
+        dd_steps,
+        args.episodes,
+        log,
+        guidance_scale=w_dd,
+    )
     results += evaluate(
-        root / "distill" / f"step{best_student['step']}.pt",
-        root / f"eval_cp_step{best_student['step']}",
+        student_ckpt,
+        guidance_dir(root / f"eval_cp_step{best_student['step']}", w_cp),
         args,
         cp_steps,
         [],
         args.episodes,
         log,
+        guidance_scale=w_cp,
     )
+    selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
     )
@@ -350,6 +400,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "distill_steps": best_student["step"] if r["method"] == "cp" else None,
             "teacher_batch_size": teacher_batch,
             "stopped": stops,
+            "guidance_selection": selection[r["method"]],
         }
         for r in results
     ]
@@ -540,6 +591,22 @@ def main(argv=None):
         "hopper-medium-expert: benchmarks/results/distillation_variants.json)",
     )
     parser.add_argument("--distill-args", nargs="*", default=[], help="extra hydra overrides of distill.py")
+    parser.add_argument(
+        "--cp-guidance-scales",
+        nargs="+",
+        type=float,
+        default=[1.0],
+        help="guidance scales w tried for the consistency planner (N = 2) on --curve-seed; the best is evaluated "
+        "on seed 0 (one value: no selection). Keep them inside the distilled range (loss.guidance_scale_max)",
+    )
+    parser.add_argument(
+        "--dd-guidance-scales",
+        nargs="+",
+        type=float,
+        default=[1.0],
+        help="the same for Decision Diffuser (N = 20)",
+    )
+    parser.add_argument("--guidance-episodes", type=int, default=20, help="episodes per guidance scale on --curve-seed")
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument(
@@ -600,6 +667,9 @@ def main(argv=None):
                 "teacher_args",
                 "distill_distance",
                 "distill_args",
+                "cp_guidance_scales",
+                "dd_guidance_scales",
+                "guidance_episodes",
                 "figure_task",
                 "figure_cp_steps",
                 "figure_dd_steps",

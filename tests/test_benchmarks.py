@@ -221,6 +221,11 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "network.dim=8",
         "--distill-args",
         "replay_buffer.batch_size=8",
+        "--cp-guidance-scales",
+        "0.5",
+        "1.0",
+        "--guidance-episodes",
+        "1",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
@@ -248,6 +253,14 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
         assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2, 2]
         assert e["settings"] == result["settings"]
+    cp = [e for e in result["entries"] if e["planner"] == "consistency"]
+    dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
+    for e in cp:  # w picked on the curve seed, one episode per scale, and the table's rows run at the pick
+        assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0]
+        assert all(p["eval_seed"] == 1000 and p["episodes"] == 1 for p in e["guidance_selection"])
+        best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
+        assert e["guidance_scale"] == best["guidance_scale"]
+    assert dd[0]["guidance_selection"] == [] and dd[0]["guidance_scale"] == 1.0
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
     best = result["entries"][0]["teacher_steps"]
