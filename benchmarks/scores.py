@@ -218,6 +218,7 @@ def _score(results: list[dict], seed: int) -> dict:
         "normalized_score_std": r["normalized_score_std"],
         "episodes": r["episodes"],
         "eval_seed": seed,
+        "guidance_scale": r["guidance_scale"],
     }
 
 
@@ -335,7 +336,15 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         root / "distill_curve.json",
         lambda kept, k: _score(
             evaluate(
-                kept, root / f"distill_curve_step{k}", args, [2], [], args.student_curve_episodes, log, args.curve_seed
+                kept,
+                guidance_dir(root / f"distill_curve_step{k}", args.curve_guidance_scale),
+                args,
+                [2],
+                [],
+                args.student_curve_episodes,
+                log,
+                args.curve_seed,
+                args.curve_guidance_scale,
             ),
             args.curve_seed,
         ),
@@ -668,6 +677,7 @@ def main(argv=None):
                 "distill_distance",
                 "distill_args",
                 "cp_guidance_scales",
+                "curve_guidance_scale",
                 "dd_guidance_scales",
                 "guidance_episodes",
                 "figure_task",
