@@ -615,6 +615,12 @@ def main(argv=None):
         default=[1.0],
         help="the same for Decision Diffuser (N = 20)",
     )
+    parser.add_argument(
+        "--curve-guidance-scale",
+        type=float,
+        default=1.0,
+        help="the guidance scale of the student's chunk scores (CP N = 2 on --curve-seed)",
+    )
     parser.add_argument("--guidance-episodes", type=int, default=20, help="episodes per guidance scale on --curve-seed")
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
