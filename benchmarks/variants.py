@@ -77,6 +77,7 @@ def rows(summary: dict, method: str) -> list[dict]:
             **{k: r[k] for k in SCORE_KEYS},
             "normalized_score_stderr": r["normalized_score_std"] / r["episodes"] ** 0.5,
             **({"times": r["times"]} if r.get("times") is not None else {}),
+            **({"guidance_scale": r["guidance_scale"]} if r.get("guidance_scale") is not None else {}),
         }
         for r in summary["results"]
         if r["method"] == method
