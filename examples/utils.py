@@ -152,13 +152,16 @@ def check_fits(model: Mapping, data: OfflineDataset, path: str | os.PathLike) ->
 
 # ------------------------------------------------------------------------------------------------------ optimiser
 def make_optimizer(optim_cfg: DictConfig, params) -> tuple[torch.optim.Optimizer, Any]:
-    """Adam (or AdamW) with a linear warm-up that does not depend on the run length (the ``optim`` section)."""
+    """Adam (or AdamW) with a linear warm-up and an optional cosine decay, fixed by the ``optim`` section, not by
+    the run length (so that runs extended in chunks resume exactly)."""
     return _make_optimizer(
         params,
         name=optim_cfg.name,
         lr=optim_cfg.lr,
         weight_decay=optim_cfg.weight_decay,
         warmup_steps=optim_cfg.warmup_steps,
+        decay_steps=optim_cfg.get("decay_steps"),
+        min_lr=optim_cfg.get("min_lr", 0.0),
     )
 
 

@@ -1,5 +1,6 @@
 """Training helpers: EMA of weights, RNG state capture, warm-up, loggers (wandb offline without a network)."""
 
+import math
 import random
 
 import numpy as np
@@ -89,6 +90,32 @@ class TestWarmupSchedule:
             opt.step()
             sched.step()
         assert lrs == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.0, 1.0])
+
+    def test_cosine_decay_closed_form_and_resume(self):
+        def lrs(steps, resume_at=None):
+            opt = torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=2.0)
+            sched = warmup_schedule(opt, 2, decay_steps=12, min_lr=0.2)
+            out = []
+            for k in range(steps):
+                if k == resume_at:  # a resumed run: a new optimizer and schedule from the saved states
+                    state = (opt.state_dict(), sched.state_dict())
+                    opt = torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=2.0)
+                    sched = warmup_schedule(opt, 2, decay_steps=12, min_lr=0.2)
+                    opt.load_state_dict(state[0])
+                    sched.load_state_dict(state[1])
+                out.append(opt.param_groups[0]["lr"])
+                opt.step()
+                sched.step()
+            return out
+
+        got = lrs(15)
+        # warm-up 1.0 (step 0), then 0.2 + 1.8 (1 + cos(pi p)) / 2 with p = min((k - 1) / 10, 1)
+        expected = [1.0] + [0.2 + 0.9 * (1 + math.cos(math.pi * min((k - 1) / 10, 1.0))) for k in range(1, 15)]
+        assert got == pytest.approx(expected)
+        assert got[1] == pytest.approx(2.0) and got[11:] == pytest.approx([0.2] * 4)
+        assert lrs(15, resume_at=6) == pytest.approx(got)  # fixed by its arguments, not by the run length
+        with pytest.raises(ValueError, match="decay_steps"):
+            warmup_schedule(torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=1.0), 5, decay_steps=5)
 
 
 def test_parameters_fingerprint_changes_with_weights():

@@ -36,6 +36,8 @@ optim:
   lr: 1.0e-4
   weight_decay: 0.0
   warmup_steps: 0
+  decay_steps: null        # null: constant after the warm-up; else a cosine to min_lr at this step (not the run length)
+  min_lr: 0.0
   grad_clip: 1.0
   ema_decay: 0.999
 

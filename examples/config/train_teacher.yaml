@@ -48,6 +48,8 @@ optim:
   lr: 1.0e-3
   weight_decay: 0.0
   warmup_steps: 200 # linear warm-up, then constant
+  decay_steps: null        # null: constant after the warm-up; else a cosine to min_lr at this step (not the run length)
+  min_lr: 0.0
   grad_clip: 1.0      # max global gradient norm (null: no clipping)
   ema_decay: 0.995  # EMA of the weights used for sampling (0: raw weights)
 

@@ -47,8 +47,11 @@ def make_optimizer(
     lr: float = 1e-4,
     weight_decay: float = 0.0,
     warmup_steps: int = 0,
+    decay_steps: int | None = None,
+    min_lr: float = 0.0,
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
-    """Adam (or AdamW) over the parameters that require grad, and a linear warm-up that ignores the run length."""
+    """Adam (or AdamW) over the parameters that require grad, a linear warm-up and, with ``decay_steps``, a cosine
+    decay to ``min_lr`` at that step: a schedule that ignores the run length (see :func:`warmup_schedule`)."""
     params = [p for p in params if p.requires_grad]
     if name == "adam":
         optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
@@ -56,7 +59,7 @@ def make_optimizer(
         optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     else:
         raise ValueError(f"optim.name must be 'adam' or 'adamw', found {name!r}.")
-    return optimizer, warmup_schedule(optimizer, warmup_steps)
+    return optimizer, warmup_schedule(optimizer, warmup_steps, decay_steps, min_lr)
 
 
 def autocast(device: torch.device, enabled: bool):

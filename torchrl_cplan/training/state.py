@@ -6,6 +6,7 @@ A trainer that restores the weights, the optimiser, the scheduler, the step and 
 
 from __future__ import annotations
 
+import math
 import random
 from typing import Mapping
 
@@ -51,13 +52,28 @@ def restore_rng_state(state: Mapping, generators: Mapping[str, torch.Generator] 
         g.set_state(state["generators"][name])
 
 
-def warmup_schedule(optimizer: torch.optim.Optimizer, warmup_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up from ``lr / warmup_steps`` to ``lr`` over ``warmup_steps`` steps, then constant.
+def warmup_schedule(
+    optimizer: torch.optim.Optimizer, warmup_steps: int, decay_steps: int | None = None, min_lr: float = 0.0
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up from ``lr / warmup_steps`` to ``lr`` over ``warmup_steps`` steps, then constant or, with
+    ``decay_steps``, a cosine from ``lr`` at the end of the warm-up to ``min_lr`` at step ``decay_steps`` (and
+    ``min_lr`` after it).
 
-    The schedule does not depend on the run's total length, so that a run cut in two and resumed follows the same
-    learning rates as an uninterrupted one.
+    The schedule is fixed by these arguments, not by the run's total length, so that a run cut in two and resumed
+    (or extended in chunks) follows the same learning rates as an uninterrupted one.
     """
     warmup_steps = max(int(warmup_steps), 0)
-    return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: 1.0 if warmup_steps == 0 else min(1.0, (step + 1) / warmup_steps)
-    )
+    if decay_steps is not None and int(decay_steps) <= warmup_steps:
+        raise ValueError(f"decay_steps ({decay_steps}) must exceed warmup_steps ({warmup_steps}).")
+    base = [group["lr"] for group in optimizer.param_groups]
+    floor = [min(float(min_lr) / lr, 1.0) if lr > 0 else 0.0 for lr in base]
+
+    def factor(step: int, floor: float) -> float:
+        if warmup_steps and step + 1 < warmup_steps:
+            return (step + 1) / warmup_steps
+        if decay_steps is None:
+            return 1.0
+        progress = min(max(step + 1 - warmup_steps, 0) / (int(decay_steps) - warmup_steps), 1.0)
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, [lambda step, f=f: factor(step, f) for f in floor])
