@@ -133,6 +133,7 @@ def table(payload: dict) -> str:
         "seeds",
         "teacher / student steps",
         "teacher samples / paper's",
+        "w DD20 / CP2",
         *(c[2] for c in COLUMNS),
         "CP2 − DD20 ± s.e.",
         "CP2 − BC",
@@ -162,6 +163,11 @@ def table(payload: dict) -> str:
         ]
         if gaps[0] != "–":
             gaps[0] += f" ± {gap_standard_error(rows):.1f}"
+        w = " / ".join(
+            ",".join(f"{g:g}" for g in sorted({e["guidance_scale"] for e in cell(rows, p, n) if "guidance_scale" in e}))
+            or "–"
+            for p, n in (("decision_diffuser", 20), ("consistency", 2))
+        )
         ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})
@@ -169,7 +175,7 @@ def table(payload: dict) -> str:
         steps = f"{','.join(map(str, teacher)) or '–'} / {','.join(map(str, student)) or '–'}"
         lines.append(
             "| "
-            + " | ".join([task, ",".join(map(str, seeds)), steps, samples_share(rows), *values, *gaps, ms, ref])
+            + " | ".join([task, ",".join(map(str, seeds)), steps, samples_share(rows), w, *values, *gaps, ms, ref])
             + " |"
         )
     episodes = sorted({e["episodes"] for e in entries})
