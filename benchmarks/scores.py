@@ -85,8 +85,10 @@ def evaluate(
     guidance_scale: float | None = None,
 ) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, at the
-    guidance scale ``guidance_scale`` (``None``: the planner config's), cached (a cached file with another episode
-    count is evaluated again)."""
+    guidance scale ``guidance_scale`` (``None``: the planner config's), in ``out_dir`` (``out_dir_w<w>`` for a w other
+    than 1, see :func:`guidance_dir`), cached (a cached file with another episode count is evaluated again)."""
+    if guidance_scale is not None:
+        out_dir = guidance_dir(out_dir, guidance_scale)
     out = out_dir / "results.json"
     cached = load_json(out, {}).get("results")
     if cached and all(r["episodes"] == episodes for r in cached):
@@ -125,12 +127,10 @@ def select_guidance(checkpoint: Path, prefix: Path, method: str, scales: list[fl
     ``args.guidance_episodes`` episodes, and every scale's score; one scale is returned as is, unscored."""
     if len(scales) == 1:
         return float(scales[0]), []
+    steps = ([2], []) if method == "cp" else ([], [20])
     points = []
     for w in scales:
-        steps = ([2], []) if method == "cp" else ([], [20])
-        results = evaluate(
-            checkpoint, guidance_dir(prefix, w), args, *steps, args.guidance_episodes, log, args.curve_seed, w
-        )
+        results = evaluate(checkpoint, prefix, args, *steps, args.guidance_episodes, log, args.curve_seed, w)
         points.append({"guidance_scale": float(w), **_score(results, args.curve_seed)})
     best = max(points, key=lambda p: p["normalized_score_mean"])
     return best["guidance_scale"], points
@@ -337,7 +337,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         lambda kept, k: _score(
             evaluate(
                 kept,
-                guidance_dir(root / f"distill_curve_step{k}", args.curve_guidance_scale),
+                root / f"distill_curve_step{k}",
                 args,
                 [2],
                 [],
@@ -364,26 +364,15 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         student_ckpt, root / f"guidance_cp_step{best_student['step']}", "cp", args.cp_guidance_scales, args, log
     )
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    results = evaluate(
-        best_ckpt,
-        guidance_dir(work / f"eval_dd_step{best['step']}", w_dd),
-        args,
-        [],
-        dd_steps,
-        args.episodes,
-        log,
-        guidance_scale=w_dd,
+    finals = (
+        (best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd),
+        (student_ckpt, root / f"eval_cp_step{best_student['step']}", cp_steps, [], w_cp),
     )
-    results += evaluate(
-        student_ckpt,
-        guidance_dir(root / f"eval_cp_step{best_student['step']}", w_cp),
-        args,
-        cp_steps,
-        [],
-        args.episodes,
-        log,
-        guidance_scale=w_cp,
-    )
+    results = [
+        r
+        for checkpoint, out_dir, cps, dds, w in finals
+        for r in evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w)
+    ]
     selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs

@@ -56,11 +56,13 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     ev = cfg.eval
     if method == "dd":
         sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))}
+    elif cfg.planner.get("times") is None:
+        sampler_options = {}
     else:
-        times = cfg.planner.get("times")
-        sampler_options = {} if times is None else {"times": [float(t) for t in times]}
-        if times is not None and len(times) != int(num_steps):
-            raise ValueError(f"planner.times holds {len(times)} times for N = {num_steps} steps: {list(times)}.")
+        times = [float(t) for t in cfg.planner.times]
+        if len(times) != int(num_steps):
+            raise ValueError(f"planner.times holds {len(times)} times for N = {num_steps} steps: {times}.")
+        sampler_options = {"times": times}
     planner = TrajectoryPlanner.from_checkpoint(
         cfg.checkpoint,
         method=method,

@@ -73,7 +73,7 @@ def warmup_schedule(
             return (step + 1) / warmup_steps
         if decay_steps is None:
             return 1.0
-        progress = min(max(step + 1 - warmup_steps, 0) / (int(decay_steps) - warmup_steps), 1.0)
+        progress = min((step + 1 - warmup_steps) / (int(decay_steps) - warmup_steps), 1.0)  # step + 1 >= warmup
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     return torch.optim.lr_scheduler.LambdaLR(optimizer, [lambda step, f=f: factor(step, f) for f in floor])
