@@ -124,13 +124,15 @@ def guidance_dir(prefix: Path, w: float) -> Path:
 
 def select_guidance(checkpoint: Path, prefix: Path, method: str, scales: list[float], args, log: Path):
     """The guidance scale of ``method`` ("cp": N = 2, "dd": N = 20) that scores best on the curve seed over
-    ``args.guidance_episodes`` episodes, and every scale's score; one scale is returned as is, unscored."""
+    ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every scale's score; one scale is
+    returned as is, unscored."""
     if len(scales) == 1:
         return float(scales[0]), []
     steps = ([2], []) if method == "cp" else ([], [20])
+    episodes = args.cp_guidance_episodes if method == "cp" else args.guidance_episodes
     points = []
     for w in scales:
-        results = evaluate(checkpoint, prefix, args, *steps, args.guidance_episodes, log, args.curve_seed, w)
+        results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w)
         points.append({"guidance_scale": float(w), **_score(results, args.curve_seed)})
     best = max(points, key=lambda p: p["normalized_score_mean"])
     return best["guidance_scale"], points
@@ -611,6 +613,13 @@ def main(argv=None):
         help="the guidance scale of the student's chunk scores (CP N = 2 on --curve-seed)",
     )
     parser.add_argument("--guidance-episodes", type=int, default=20, help="episodes per guidance scale on --curve-seed")
+    parser.add_argument(
+        "--cp-guidance-episodes",
+        type=int,
+        default=None,
+        help="the same for the consistency planner (default: --guidance-episodes; CP is cheap, and 20 episodes of "
+        "one seed's noise stream were 15 points off the 50-episode score: docs/results.md)",
+    )
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument(
@@ -620,6 +629,8 @@ def main(argv=None):
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
     parser.add_argument("--replot", action="store_true", help="only redraw the figures from the results file")
     args = parser.parse_args(argv)
+    if args.cp_guidance_episodes is None:
+        args.cp_guidance_episodes = args.guidance_episodes
     for name in ("teacher_args", "distill_args"):  # ``preset=X`` (the old way) means --preset X
         preset, rest = split_preset(getattr(args, name))
         if preset is not None and preset != args.preset:
@@ -675,6 +686,7 @@ def main(argv=None):
                 "curve_guidance_scale",
                 "dd_guidance_scales",
                 "guidance_episodes",
+                "cp_guidance_episodes",
                 "figure_task",
                 "figure_cp_steps",
                 "figure_dd_steps",

@@ -30,7 +30,7 @@ from torchrl_cplan import TrajectoryPlanner
 from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.data.generation.maze import private_maze_files
-from torchrl_cplan.envs import eval_env, first_episode_returns, max_episode_steps
+from torchrl_cplan.envs import eval_env, first_episode_returns, first_success_steps, max_episode_steps
 from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.provenance import results_header, write_json
 
@@ -77,7 +77,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
     max_steps = int(ev.max_episode_steps or max_episode_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)
-    returns, successes, plans, env_steps, env_time = [], [], None, 0, 0.0
+    returns, successes, to_goal, plans, env_steps, env_time = [], [], [], None, 0, 0.0
     rounds = math.ceil(int(ev.episodes) / num_envs)
     with (
         eval_env(
@@ -108,6 +108,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                 ret, succ = first_episode_returns(rollout.cpu())
                 returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
                 successes.extend(np.atleast_1d(succ).tolist())
+                to_goal.extend(np.atleast_1d(first_success_steps(rollout.cpu())).tolist())
                 if plans is None and ev.draw_plans and "plan" in rollout.keys():
                     plans = {
                         "plan": rollout["plan"][0].cpu().numpy(),
@@ -118,6 +119,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         if rounds * num_envs > int(ev.episodes)
         else np.asarray(returns)
     )
+    to_goal = np.asarray(to_goal[: len(returns)])
+    reached = to_goal[~np.isnan(to_goal)]
     task = checkpoint["dataset"].get("task")
     references = find_reference_scores(task, checkpoint["dataset"].get("reference_scores"))
     scores = None if references is None else np.asarray(normalized_score(task, returns, references))
@@ -136,7 +139,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "returns": returns.tolist(),
-        "success_rate": float(np.mean(successes)),
+        "success_rate": float(np.mean(successes[: len(returns)])),
+        "steps_to_goal_mean": float(reached.mean()) if reached.size else None,
         "ms_per_action_median": 1000.0 * statistics.median(policy.times),
         "num_envs": num_envs,
         "env_steps_per_second": env_steps / max(env_time, 1e-9),
@@ -294,6 +298,7 @@ def run(cfg: DictConfig) -> dict:
         "checkpoint_training": {k: checkpoint.get("training", {}).get(k) for k in ("stage", "step")},
         "task": task,
         "dataset": checkpoint["dataset"]["id"],
+        "goal_conditioned": bool(checkpoint["dataset"].get("goal_key")),
         "note": "Scores on locally generated D4RL-style data; not published D4RL numbers.",
         "scores": scores_note,
         "device": str(ctx.device),
@@ -305,18 +310,27 @@ def run(cfg: DictConfig) -> dict:
     return summary
 
 
-def format_table(summary: dict) -> str:
-    """The results as a plain-text table (planner, N, ms per action, normalised score, success)."""
+def format_table(summary: dict, goal: bool = False) -> str:
+    """The results as a plain-text table: planner, N, ms per action, the normalised score's mean ± its standard
+    error over the episodes, and with ``goal`` (a maze) the success rate and the mean steps to the goal of the
+    episodes that reach it."""
     names = {"cp": "consistency (CP)", "dd": "Decision Diffuser (DD)"}
     normalised = all(r["normalized_score_mean"] is not None for r in summary["results"])
-    key, head = ("normalized_score", "score") if normalised else ("return", "return")
-    lines = [f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {head:>14s} {'success':>8s}"]
+    key, head = ("normalized_score", "score ± s.e.") if normalised else ("return", "return ± s.e.")
+    lines = [
+        f"{'planner':24s} {'N':>3s} {'ms/action':>10s} {head:>15s}"
+        + (f" {'success':>8s} {'to goal':>8s}" if goal else "")
+    ]
     for r in summary["results"]:
-        lines.append(
-            f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
-            f"{r[key + '_mean']:7.1f} ± {r[key + '_std']:4.1f} "
-            f"{100 * r['success_rate']:7.0f}%"
-        )
+        se = r[key + "_std"] / math.sqrt(r["episodes"])
+        line = f"{names[r['method']]:24s} {r['num_steps']:3d} {r['ms_per_action_median']:10.1f} "
+        line += f"{r[key + '_mean']:8.1f} ± {se:4.1f}"
+        if goal:
+            steps = r.get("steps_to_goal_mean")
+            line += f" {100 * r['success_rate']:7.0f}% {'-' if steps is None else f'{steps:.0f}':>8s}"
+        lines.append(line)
+    if summary["results"]:
+        lines.append(f"({summary['results'][0]['episodes']} episodes each; s.e. = std / sqrt(episodes))")
     if not normalised:
         lines.append(summary["scores"])
     return "\n".join(lines)
@@ -325,7 +339,7 @@ def format_table(summary: dict) -> str:
 @hydra.main(config_path="config", config_name="evaluate", version_base=None)
 def main(cfg: DictConfig) -> None:
     summary = run(cfg)
-    print(format_table(summary))
+    print(format_table(summary, goal=summary["goal_conditioned"]))
     print(f"results: {cfg.output}")
 
 

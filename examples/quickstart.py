@@ -91,7 +91,7 @@ def main(cfg: DictConfig) -> None:
     timings["evaluate"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
 
-    table = evaluate.format_table(summary)
+    table = evaluate.format_table(summary, goal=summary["goal_conditioned"])
     lines = [
         f"PointMaze U-Maze, {summary['results'][0]['episodes']} episodes per planner "
         f"(scores: 100 * (R - random) / (controller - random), data generated here, not D4RL)",

@@ -226,6 +226,8 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "1.0",
         "--guidance-episodes",
         "1",
+        "--cp-guidance-episodes",
+        "2",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
@@ -255,9 +257,9 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["settings"] == result["settings"]
     cp = [e for e in result["entries"] if e["planner"] == "consistency"]
     dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
-    for e in cp:  # w picked on the curve seed, one episode per scale, and the table's rows run at the pick
+    for e in cp:  # w picked on the curve seed, two episodes per scale, and the table's rows run at the pick
         assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0]
-        assert all(p["eval_seed"] == 1000 and p["episodes"] == 1 for p in e["guidance_selection"])
+        assert all(p["eval_seed"] == 1000 and p["episodes"] == 2 for p in e["guidance_selection"])
         best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
         assert e["guidance_scale"] == best["guidance_scale"]
     assert dd[0]["guidance_selection"] == [] and dd[0]["guidance_scale"] == 1.0

@@ -5,7 +5,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_cplan.envs import first_episode_mask, first_episode_returns, make_eval_env, max_episode_steps
+from torchrl_cplan.envs import (
+    first_episode_mask,
+    first_episode_returns,
+    first_success_steps,
+    make_eval_env,
+    max_episode_steps,
+)
 
 HOPPER = {"env": {"gym_id": "Hopper-v5", "gym_kwargs": {}}, "obs_dim": 11}
 
@@ -27,6 +33,16 @@ def test_first_episode_returns_sum_the_first_episode_only():
     returns, success = first_episode_returns(td)
     np.testing.assert_allclose(returns, [3.0, 0.0])
     assert success.tolist() == [True, False]
+
+
+def test_first_success_steps_count_to_the_first_reward_of_the_first_episode():
+    # env 0: goal at its 2nd step; env 1: a reward only after its first done (not counted); env 2: at its 1st step
+    td = rollout(
+        [[0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], [[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0], [1.0, 0, 0, 0]]
+    )
+    steps = first_success_steps(td)
+    np.testing.assert_array_equal(steps[[0, 2]], [2.0, 1.0])
+    assert np.isnan(steps[1])
 
 
 def test_max_episode_steps_is_the_registered_limit():

@@ -4,7 +4,7 @@ A checkpoint's ``dataset`` section names the Gymnasium environment its data came
 ``env.gym_kwargs``) and how states were built (``goal_key``: PointMaze's goal appended to the state).
 :func:`make_eval_env` builds that environment (batched), with the same states and the planner's transforms;
 :func:`max_episode_steps` is its registered time limit; :func:`first_episode_returns` reads the return of each
-environment's first episode off ``[E, T]`` rollouts.
+environment's first episode off ``[E, T]`` rollouts, :func:`first_success_steps` the steps it took to the goal.
 
 Examples:
     >>> from torchrl_cplan import TrajectoryPlanner  # doctest: +SKIP
@@ -29,6 +29,7 @@ __all__ = [
     "eval_env",
     "first_episode_mask",
     "first_episode_returns",
+    "first_success_steps",
     "make_eval_env",
     "make_gym_env",
     "max_episode_steps",
@@ -141,3 +142,11 @@ def first_episode_returns(rollout) -> tuple[np.ndarray, np.ndarray]:
     """Return and success (any positive reward) of the first episode of each environment of ``[E, T]`` rollouts."""
     first = rollout["next", "reward"].squeeze(-1) * first_episode_mask(rollout)
     return first.sum(-1).double().numpy(), (first > 0).any(-1).numpy()
+
+
+def first_success_steps(rollout) -> np.ndarray:
+    """``[E]`` float: the environment steps of each environment's first episode up to and including its first
+    positive reward (a maze's goal reached), ``nan`` where the first episode never reaches it."""
+    first = (rollout["next", "reward"].squeeze(-1) > 0) & first_episode_mask(rollout)
+    steps = first.long().argmax(-1).double().numpy() + 1.0
+    return np.where(first.any(-1).numpy(), steps, np.nan)

@@ -19,6 +19,7 @@ teacher:
 distill:
   - replay_buffer.batch_size=128
   - optim.lr=3.0e-4     # 800 steps: the larger rate learns more in a short run (the cpu preset's 1e-4 is for 4k+)
+  - optim.decay_steps=800   # cosine to 0 over the run: a constant lr erodes the student's low-noise accuracy
   - train.steps=800
   - train.checkpoint_every=500
 evaluate:
