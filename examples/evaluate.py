@@ -3,10 +3,11 @@
 One checkpoint builds each planner (:meth:`torchrl_cplan.TrajectoryPlanner.from_checkpoint`); ``eval.num_envs``
 environments are stepped together (``SerialEnv`` or ``ParallelEnv``), one batched planner call per step, for
 ``eval.episodes`` episodes per seed in ``eval.seeds``. A result reports the normalised score (mean and standard
-deviation over all episodes and seeds), the raw returns, the success rate (mazes: the goal reached at least once),
-the median milliseconds per planner call (each environment's action latency: one call plans for all of them) and
-the environment steps per second. Results go to ``output`` (JSON) next to a plot of score and ms per action against
-N for both planners (the paper's Figure 2) and, for mazes, the plans of the first episode drawn over the maze.
+deviation over all episodes and seeds), the raw returns, the success rate (mazes: the goal reached at least once)
+and the mean steps to the goal of the episodes that reach it, the median milliseconds per planner call (each
+environment's action latency: one call plans for all of them) and the environment steps per second. Results go
+to ``output`` (JSON) next to a plot of score and ms per action against N for both planners (the paper's Figure 2)
+and, for mazes, the plans of the first episode drawn over the maze.
 
 Examples:
     python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt
