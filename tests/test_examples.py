@@ -231,6 +231,8 @@ class TestEvaluate:
         for r in rows.values():
             assert r["episodes"] == 2 and len(r["returns"]) == 2 and r["ms_per_action_median"] > 0
             assert r["env_steps_per_second"] > 0
+            assert "steps_to_goal_mean" in r and 0 <= r["success_rate"] <= 1
+        assert ("to goal" in proc.stdout) == summary["goal_conditioned"]  # the maze columns for goal-conditioned data
         assert rows[("dd", 2)]["network_calls_per_action"] == 3
         assert rows[("dd", 2)]["S_churn"] == 5.0 and "S_churn" not in rows[("cp", 2)]
         for path in summary["files"].values():
@@ -500,6 +502,7 @@ class TestQuickstart:
         proc = run_example("quickstart.py", overrides, timeout=300)
         for row in ("consistency (CP)           1", "consistency (CP)           2", "Decision Diffuser (DD)     2"):
             assert row in proc.stdout
+        assert "score ± s.e.  success  to goal" in proc.stdout  # a maze: success and steps to the goal
         assert (tmp_path / "quickstart.txt").is_file() and (tmp_path / "evaluate" / "results_vs_N.png").is_file()
         assert (tmp_path / "teacher" / "checkpoint.pt").is_file() and (tmp_path / "distill" / "checkpoint.pt").is_file()
         # a second run skips the finished stages
