@@ -2,7 +2,7 @@
 
 One command, nothing from outside the repository (``examples/config/quickstart.yaml``)::
 
-    python examples/quickstart.py                 # about 12 minutes on a 2-core CPU
+    python examples/quickstart.py                 # about 11 minutes on a 2-core CPU
     python examples/quickstart.py run_dir=/tmp/qs dataset.steps=50000
 
 The dataset is generated with the project's waypoint controller (``cplan data make pointmaze-umaze``) into
