@@ -106,21 +106,18 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                 rollout = env.rollout(max_steps, policy, break_when_any_done=False, callback=lambda *_: bar.update(1))
                 env_time += time.perf_counter() - start
                 env_steps += rollout.numel()
-                ret, succ = first_episode_returns(rollout.cpu())
-                returns.extend(np.atleast_1d(ret).tolist())  # a single (unbatched) env gives 0-d arrays
-                successes.extend(np.atleast_1d(succ).tolist())
-                to_goal.extend(np.atleast_1d(first_success_steps(rollout.cpu())).tolist())
+                on_cpu = rollout.cpu()
+                keep = min(num_envs, int(ev.episodes) - r * num_envs)  # the last round may run spare envs
+                ret, succ = first_episode_returns(on_cpu)
+                returns.extend(np.atleast_1d(ret).tolist()[:keep])  # a single (unbatched) env gives 0-d arrays
+                successes.extend(np.atleast_1d(succ).tolist()[:keep])
+                to_goal.extend(np.atleast_1d(first_success_steps(on_cpu)).tolist()[:keep])
                 if plans is None and ev.draw_plans and "plan" in rollout.keys():
                     plans = {
                         "plan": rollout["plan"][0].cpu().numpy(),
                         "observation": rollout["observation"][0].cpu().numpy(),
                     }
-    returns = (
-        np.asarray(returns[: int(ev.episodes) * len(ev.seeds)])
-        if rounds * num_envs > int(ev.episodes)
-        else np.asarray(returns)
-    )
-    to_goal = np.asarray(to_goal[: len(returns)])
+    returns, to_goal = np.asarray(returns), np.asarray(to_goal)
     reached = to_goal[~np.isnan(to_goal)]
     task = checkpoint["dataset"].get("task")
     references = find_reference_scores(task, checkpoint["dataset"].get("reference_scores"))
@@ -140,7 +137,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "returns": returns.tolist(),
-        "success_rate": float(np.mean(successes[: len(returns)])),
+        "success_rate": float(np.mean(successes)),
         "steps_to_goal_mean": float(reached.mean()) if reached.size else None,
         "ms_per_action_median": 1000.0 * statistics.median(policy.times),
         "num_envs": num_envs,

@@ -239,6 +239,30 @@ class TestEvaluate:
             assert Path(path).stat().st_size > 1000
         assert "consistency (CP)" in proc.stdout and "Decision Diffuser (DD)" in proc.stdout
 
+    def test_spare_envs_of_a_last_round_are_not_counted(self, student_checkpoint, tmp_path, monkeypatch):
+        """3 episodes on 2 envs per seed (the second round runs one spare env), 2 seeds: 3 episodes each."""
+        from torchrl_cplan.envs import first_episode_returns
+
+        import evaluate
+
+        def start_as_return(rollout):  # the maze's sparse return is 0 here: each episode's start tells them apart
+            _, success = first_episode_returns(rollout)
+            return rollout["observation"][..., 0, 0].double().numpy(), success
+
+        monkeypatch.setattr(evaluate, "first_episode_returns", start_as_return)
+        small = [*COMMON, "eval.episodes=3", "eval.num_envs=2", "eval.max_episode_steps=4", "eval.plot=false"]
+
+        def returns(seeds, out):
+            cfg = [f"checkpoint={student_checkpoint}", f"run_dir={out}", *small, f"eval.seeds=[{seeds}]"]
+            evaluate.run(compose("evaluate", cfg))
+            (row,) = json.loads((out / "results.json").read_text())["results"]
+            return row["returns"]
+
+        both = returns("0,1", tmp_path / "both")
+        assert len(both) == 6 and len(set(both)) == 6
+        # each seed alone gives the same 3 episodes: none of the 6 came from a spare env
+        assert both == pytest.approx(returns("0", tmp_path / "s0") + returns("1", tmp_path / "s1"))
+
     def test_consistency_times(self, student_checkpoint, tmp_path):
         import evaluate
 
