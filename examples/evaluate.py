@@ -32,6 +32,7 @@ from torchrl_cplan.checkpoint import load_checkpoint
 from torchrl_cplan.data import find_reference_scores, normalized_score
 from torchrl_cplan.data.generation.maze import private_maze_files
 from torchrl_cplan.envs import eval_env, first_episode_returns, first_success_steps, max_episode_steps
+from torchrl_cplan.modules.sampling import ODEConsistencySampler
 from torchrl_cplan.progress import progress_bar
 from torchrl_cplan.provenance import results_header, write_json
 
@@ -75,6 +76,17 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         compile=cfg.planner.get("compile", False),  # true, or a dict of torch.compile kwargs
         **sampler_options,
     )
+    functions = cfg.planner.get("consistency_function") if method == "cp" else None
+    if functions is not None:  # the diagnostic: the teacher's ODE as the consistency function at chosen steps
+        teacher = TrajectoryPlanner.from_checkpoint(checkpoint, method="dd", device=device).denoiser
+        planner.sampler = ODEConsistencySampler(
+            teacher,
+            planner.sampler.times,
+            [str(f) for f in functions],
+            ode_steps=int(cfg.planner.ode_steps),
+            sigma_min=planner.sampler.sigma_min,
+        )
+        sampler_options.update(consistency_function=planner.sampler.functions, ode_steps=planner.sampler.ode_steps)
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
     max_steps = int(ev.max_episode_steps or max_episode_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)

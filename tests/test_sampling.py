@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_cplan import consistency_sampler, consistency_times, heun_sampler, karras_sigmas
-from torchrl_cplan.modules import guided_denoise, heun_step, inpaint_history, to_d
+from torchrl_cplan.modules import ODEConsistencySampler, guided_denoise, heun_step, inpaint_history, to_d
 
 SD = 0.5
 
@@ -220,6 +220,72 @@ class TestConsistencySampler:
             consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [80.0, 0.001], sigma_min=0.002)
         with pytest.raises(ValueError, match="times"):
             consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [1.0, 80.0])
+
+
+class TestODEConsistencySampler:
+    """The teacher's ODE as the consistency function (the diagnostic of a perfect student)."""
+
+    def test_ode_steps_match_the_exact_consistency_function(self):
+        # deterministic (no re-noising): each "ode" step maps x_t to the ODE's end at 0, x * SD / sqrt(t^2 + SD^2)
+        x_T = 80 * torch.randn(4, 6, 2, dtype=torch.float64)
+        sampler = ODEConsistencySampler(gaussian_denoiser, [80.0, 2.0], ode_steps=200)
+        out = sampler(None, x_T / 80, deterministic=True, validate_args=False)
+        exact = x_T * SD / math.sqrt(80.0**2 + SD**2) * SD / math.sqrt(2.0**2 + SD**2)
+        torch.testing.assert_close(out, exact, rtol=1e-3, atol=0)  # Heun's error at 200 levels: 6e-4
+
+    def test_one_ode_step_is_the_heun_sampler(self):
+        noise = torch.randn(3, 5, 2, dtype=torch.float64)
+        sampler = ODEConsistencySampler(gaussian_denoiser, [80.0], ode_steps=7)
+        reference = heun_sampler(gaussian_denoiser, 80 * noise, karras_sigmas(7).flip(0))
+        torch.testing.assert_close(sampler(None, noise), reference)
+        assert sampler.network_calls == 13
+
+    def test_student_steps_call_the_model_with_time_and_guidance(self):
+        eps, times = 0.002, [80.0, 2.0]
+        history, calls = torch.randn(3, 2, 2), []
+
+        def student(x, t, return_to_go=None, guidance_scale=None):
+            assert torch.equal(x[:, :2], history)
+            calls.append((t[0].item(), guidance_scale))
+            return 0.5 * x
+
+        teacher = CountingDenoiser()
+        sampler = ODEConsistencySampler(teacher, times, ["ode", "student"], ode_steps=4, sigma_min=eps)
+        assert sampler.network_calls == 7 + 1
+        noise, rtg = torch.randn(3, 6, 2), torch.ones(3, 1)
+        out = sampler(
+            student,
+            noise,
+            return_to_go=rtg,
+            guidance_scale=0.7,
+            inpaint=lambda y: inpaint_history(y, history),
+            generator=torch.Generator().manual_seed(1),
+        )
+        assert calls == [(2.0, 0.7)] and torch.equal(out[:, :2], history)
+        assert teacher.calls == [6] * 7  # guided: the conditional and unconditional inputs in one forward
+        assert all(torch.equal(x[:3, :2], history) for x in teacher.inputs)  # history inpainted into every call
+        # the student's input: the ODE's end, re-noised to t = 2 from the generator
+        first = heun_sampler(
+            teacher,
+            80 * noise,
+            karras_sigmas(4, eps, 80.0).flip(0),
+            return_to_go=rtg,
+            guidance_scale=0.7,
+            inpaint=lambda y: inpaint_history(y, history),
+        )
+        z = torch.randn(first.shape, generator=torch.Generator().manual_seed(1))
+        expected = inpaint_history(0.5 * inpaint_history(first + math.sqrt(4.0 - eps**2) * z, history), history)
+        torch.testing.assert_close(out, expected)
+
+    def test_bad_arguments(self):
+        with pytest.raises(ValueError, match="functions"):
+            ODEConsistencySampler(gaussian_denoiser, [80.0, 2.0], ["ode"])
+        with pytest.raises(ValueError, match="functions"):
+            ODEConsistencySampler(gaussian_denoiser, [80.0], ["teacher"])
+        with pytest.raises(ValueError, match="ode_steps"):
+            ODEConsistencySampler(gaussian_denoiser, [80.0], ode_steps=1)
+        with pytest.raises(ValueError, match="times"):
+            ODEConsistencySampler(gaussian_denoiser, [2.0, 80.0])
 
 
 class TestConsistencyTimes:

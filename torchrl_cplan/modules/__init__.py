@@ -8,6 +8,7 @@ from torchrl_cplan.modules.planner import OpenLoopPlanner, TrajectoryPlanner
 from torchrl_cplan.modules.sampling import (
     ConsistencyPlanSampler,
     HeunPlanSampler,
+    ODEConsistencySampler,
     consistency_sampler,
     consistency_times,
     guided_denoise,
@@ -27,6 +28,7 @@ __all__ = [
     "GuidanceEmbedding",
     "InverseDynamics",
     "NoiseEmbedding",
+    "ODEConsistencySampler",
     "ReturnEmbedding",
     "TemporalUnet",
     "OpenLoopPlanner",

@@ -364,3 +364,102 @@ class ConsistencyPlanSampler:
 
     def __repr__(self) -> str:
         return f"ConsistencyPlanSampler(times={[round(t, 4) for t in self.times]})"
+
+
+class ODEConsistencySampler:
+    """Multistep consistency sampling in which chosen steps use the teacher's ODE as the consistency function.
+
+    A diagnostic, not a fast planner: the consistency function a student approximates is the map from ``x_t`` to
+    the end of the teacher's probability-flow ODE through it. Here ``f(x, t)`` is, for each step marked ``"ode"``,
+    that ODE integrated by :func:`heun_sampler` (guided, history inpainted) over ``ode_steps`` Karras levels from
+    ``t`` down to ``sigma_min``, and for each step marked ``"student"``, the planner's own network. All-``"ode"``
+    scores what a perfect student would at these ``times``; a mix says which of the student's steps costs the score.
+
+    Args:
+        teacher: the guided denoiser ``D(x, sigma, return_to_go=..., drop_mask=...)`` (an :class:`EDMPrecond`).
+        times: the consistency times ``T = t_N > ... > t_1``, as for :class:`ConsistencyPlanSampler`.
+        functions: per time, ``"ode"`` or ``"student"`` (default: all ``"ode"``).
+        ode_steps: Heun levels of each ODE solve (``2 ode_steps - 1`` guided teacher calls).
+        sigma_min, rho: the Karras grid of the solves; ``sigma_min`` is also the re-noising's eps.
+
+    Examples:
+        >>> D = lambda x, sigma, **kw: x * 0.25 / (sigma[:, None, None] ** 2 + 0.25)  # exact for N(0, 0.25 I)
+        >>> ODEConsistencySampler(D, [80.0, 2.0], ode_steps=8)(None, torch.randn(2, 8, 3)).shape
+        torch.Size([2, 8, 3])
+    """
+
+    kind = "cp"
+
+    def __init__(
+        self,
+        teacher: Callable,
+        times: Sequence[float],
+        functions: Sequence[str] | None = None,
+        *,
+        ode_steps: int = 10,
+        sigma_min: float = 0.002,
+        rho: float = 7.0,
+    ):
+        self.teacher = teacher
+        self.times = _as_levels(times, "times")
+        self.functions = list(functions) if functions is not None else ["ode"] * len(self.times)
+        if len(self.functions) != len(self.times) or not set(self.functions) <= {"ode", "student"}:
+            raise ValueError(
+                f"functions must give 'ode' or 'student' for each of the {len(self.times)} times, "
+                f"found {self.functions}."
+            )
+        if int(ode_steps) != ode_steps or ode_steps < 2:
+            raise ValueError(f"ode_steps must be an integer >= 2, found {ode_steps}.")
+        if self.times[-1] <= sigma_min:
+            raise ValueError(f"times must stay above sigma_min = {sigma_min}, found {self.times}.")
+        self.num_steps, self.ode_steps = len(self.times), int(ode_steps)
+        self.sigma_min, self.rho = float(sigma_min), float(rho)
+
+    @property
+    def network_calls(self) -> int:
+        """Network forward passes per plan (a guided teacher call counts once: one batched forward)."""
+        return sum(2 * self.ode_steps - 1 if f == "ode" else 1 for f in self.functions)
+
+    def _ode(self, x: torch.Tensor, t: float, return_to_go, guidance_scale, inpaint) -> torch.Tensor:
+        levels = karras_sigmas(self.ode_steps, self.sigma_min, t, self.rho).flip(0)
+        return heun_sampler(
+            self.teacher,
+            x,
+            levels,
+            return_to_go=return_to_go,
+            guidance_scale=guidance_scale,
+            inpaint=inpaint,
+            validate_args=False,
+        )
+
+    def __call__(
+        self,
+        model: Callable | None,
+        noise: torch.Tensor,
+        *,
+        return_to_go: torch.Tensor | None = None,
+        guidance_scale: float | torch.Tensor | None = None,
+        inpaint: Inpaint | None = None,
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+        validate_args: bool = True,
+    ) -> torch.Tensor:
+        if validate_args:
+            check_finite("noise", noise)
+        inpaint = inpaint if inpaint is not None else (lambda y: y)
+        x = self.times[0] * noise
+        for k, (t, function) in enumerate(zip(self.times, self.functions)):
+            if k:
+                x = x + math.sqrt(t**2 - self.sigma_min**2) * _noise_like(x, generator, deterministic)
+            if function == "ode":
+                x = self._ode(x, t, return_to_go, guidance_scale, inpaint)
+            else:
+                kwargs = {} if guidance_scale is None else {"guidance_scale": guidance_scale}
+                x = model(inpaint(x), _full_sigma(t, x), return_to_go=return_to_go, **kwargs)
+        return inpaint(x)
+
+    def __repr__(self) -> str:
+        return (
+            f"ODEConsistencySampler(times={[round(t, 4) for t in self.times]}, functions={self.functions}, "
+            f"ode_steps={self.ode_steps})"
+        )

@@ -5,3 +5,5 @@ times: null           # the N step times t_N > ... (null: evenly spaced indices 
 guidance_scale: 1.0
 target_return: 1.0     # normalised return-to-go condition
 compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}
+consistency_function: null  # diagnostic: per step 'student' or 'ode' (the teacher's guided ODE from that time)
+ode_steps: 10          # Heun levels of each 'ode' step
