@@ -277,13 +277,19 @@ class TestODEConsistencySampler:
         expected = inpaint_history(0.5 * inpaint_history(first + math.sqrt(4.0 - eps**2) * z, history), history)
         torch.testing.assert_close(out, expected)
 
+    def test_one_ode_step_is_the_guided_denoiser(self):
+        teacher, x = CountingDenoiser(), torch.randn(2, 4, 3)
+        rtg = torch.ones(2, 1)
+        out = ODEConsistencySampler(teacher, [5.0], ode_steps=1)(None, x, return_to_go=rtg, guidance_scale=0.5)
+        torch.testing.assert_close(out, guided_denoise(teacher, 5.0 * x, 5.0, rtg, 0.5))
+
     def test_bad_arguments(self):
         with pytest.raises(ValueError, match="functions"):
             ODEConsistencySampler(gaussian_denoiser, [80.0, 2.0], ["ode"])
         with pytest.raises(ValueError, match="functions"):
             ODEConsistencySampler(gaussian_denoiser, [80.0], ["teacher"])
         with pytest.raises(ValueError, match="ode_steps"):
-            ODEConsistencySampler(gaussian_denoiser, [80.0], ode_steps=1)
+            ODEConsistencySampler(gaussian_denoiser, [80.0], ode_steps=0)
         with pytest.raises(ValueError, match="times"):
             ODEConsistencySampler(gaussian_denoiser, [2.0, 80.0])
 

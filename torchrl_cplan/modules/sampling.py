@@ -379,7 +379,8 @@ class ODEConsistencySampler:
         teacher: the guided denoiser ``D(x, sigma, return_to_go=..., drop_mask=...)`` (an :class:`EDMPrecond`).
         times: the consistency times ``T = t_N > ... > t_1``, as for :class:`ConsistencyPlanSampler`.
         functions: per time, ``"ode"`` or ``"student"`` (default: all ``"ode"``).
-        ode_steps: Heun levels of each ODE solve (``2 ode_steps - 1`` guided teacher calls).
+        ode_steps: Heun levels of each ODE solve (``2 ode_steps - 1`` guided teacher calls); 1 is one Euler step
+            to 0, the guided denoiser ``D_w(x; t)`` itself (the teacher as a one-step "student").
         sigma_min, rho: the Karras grid of the solves; ``sigma_min`` is also the re-noising's eps.
 
     Examples:
@@ -408,8 +409,8 @@ class ODEConsistencySampler:
                 f"functions must give 'ode' or 'student' for each of the {len(self.times)} times, "
                 f"found {self.functions}."
             )
-        if int(ode_steps) != ode_steps or ode_steps < 2:
-            raise ValueError(f"ode_steps must be an integer >= 2, found {ode_steps}.")
+        if int(ode_steps) != ode_steps or ode_steps < 1:
+            raise ValueError(f"ode_steps must be a positive integer, found {ode_steps}.")
         if self.times[-1] <= sigma_min:
             raise ValueError(f"times must stay above sigma_min = {sigma_min}, found {self.times}.")
         self.num_steps, self.ode_steps = len(self.times), int(ode_steps)
@@ -421,7 +422,7 @@ class ODEConsistencySampler:
         return sum(2 * self.ode_steps - 1 if f == "ode" else 1 for f in self.functions)
 
     def _ode(self, x: torch.Tensor, t: float, return_to_go, guidance_scale, inpaint) -> torch.Tensor:
-        levels = karras_sigmas(self.ode_steps, self.sigma_min, t, self.rho).flip(0)
+        levels = [t] if self.ode_steps == 1 else karras_sigmas(self.ode_steps, self.sigma_min, t, self.rho).flip(0)
         return heun_sampler(
             self.teacher,
             x,
