@@ -58,6 +58,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
     ev = cfg.eval
     if method == "dd":
         sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))}
+        if cfg.planner.get("sigma_max") is not None:  # the first noise level (default: the teacher's T)
+            sampler_options["sigma_max"] = float(cfg.planner.sigma_max)
     elif cfg.planner.get("times") is None:
         sampler_options = {}
     else:

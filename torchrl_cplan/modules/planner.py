@@ -236,11 +236,14 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         *,
         num_steps: int = 20,
         S_churn: float = 0.0,
+        sigma_max: float | None = None,
         **kwargs,
     ) -> "TrajectoryPlanner":
         """The Decision Diffuser baseline: the EDM teacher, Heun with classifier-free guidance, ``num_steps`` levels
-        (``S_churn > 0``: EDM's stochastic sampler, see :class:`HeunPlanSampler`)."""
-        sampler = HeunPlanSampler(num_steps, sigma_min=teacher.sigma_min, sigma_max=teacher.sigma_max, S_churn=S_churn)
+        (``S_churn > 0``: EDM's stochastic sampler, see :class:`HeunPlanSampler`) from ``sigma_max`` (default the
+        teacher's T) down to its ``sigma_min``."""
+        sigma_max = teacher.sigma_max if sigma_max is None else float(sigma_max)
+        sampler = HeunPlanSampler(num_steps, sigma_min=teacher.sigma_min, sigma_max=sigma_max, S_churn=S_churn)
         return cls(teacher, sampler, inverse_dynamics, normalizer, **kwargs)
 
     @classmethod
