@@ -281,6 +281,34 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert [(e["planner"], e["steps"], e["normalized_score_mean"]) for e in again] == [
         (e["planner"], e["steps"], e["normalized_score_mean"]) for e in result["entries"]
     ]
+    # benchmarks/schedules.py on the pipeline's student: both planners from explicit first noise levels
+    student = run_dir / f"from_teacher_step{best}" / "distill" / "step4.pt"
+    points = ["cp:80,2.2448", "cp:5", "cp:5:ode:1", "cp:80,2:student,ode:2", "dd:2@5"]
+    sched = [sys.executable, str(ROOT / "benchmarks" / "schedules.py"), "--checkpoint", str(student), "--point"]
+    sched += [*points, "--episodes", "1", "--eval-envs", "1", "--max-episode-steps", "3", "--threads", "1"]
+    sched += ["--work-dir", str(tmp_path / "schedules"), "--out", str(tmp_path / "schedules.json")]
+    subprocess.run(sched, check=True, capture_output=True, timeout=600, cwd=ROOT)
+    table = json.loads((tmp_path / "schedules.json").read_text())
+    assert [p["point"] for p in table["points"]] == points and (tmp_path / "schedules.png").is_file()
+    calls = [p["network_calls_per_action"] for p in table["points"]]
+    assert calls == [2, 1, 1, 1 + 3, 3]  # Heun over K levels: 2K - 1 guided calls
+    assert table["points"][4]["sigma_max"] == 5.0 and table["points"][1]["times"] == [5.0]
+    assert all(p["episodes"] == 1 and p["seeds"] == [1000] for p in table["points"])
+
+
+def test_schedule_points_are_parsed_with_errors_that_name_them():
+    schedules = _load("schedules")
+    assert schedules.parse_point("cp:5,1.38") == {"method": "cp", "num_steps": 2, "times": [5.0, 1.38]}
+    assert schedules.parse_point("dd:20@5") == {"method": "dd", "num_steps": 20, "sigma_max": 5.0}
+    assert schedules.overrides(schedules.parse_point("cp:80,2:ode,student:10")) == [
+        "planner.num_steps=2",
+        "planner.times=[80.0,2.0]",
+        "planner.consistency_function=[ode,student]",
+        "planner.ode_steps=10",
+    ]
+    for bad in ("cp:1,5", "cp:5:ode", "cp:5,1:ode:3", "xx:3", "dd:two@5"):
+        with pytest.raises(ValueError, match=bad.split(":")[0]):
+            schedules.parse_point(bad)
 
 
 def test_plateau_rule_against_its_standard_error():
