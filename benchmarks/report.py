@@ -168,6 +168,9 @@ def table(payload: dict) -> str:
             or "–"
             for p, n in (("decision_diffuser", 20), ("consistency", 2))
         )
+        picked = sorted({tuple(e["times"]) for e in cell(rows, "consistency", 2) if e.get("times")})
+        if picked:  # explicit consistency times (benchmarks/scores.py --cp-times): the default is 80, 2.24
+            w += " (t = " + "; ".join(", ".join(f"{t:g}" for t in times) for times in picked) + ")"
         ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})

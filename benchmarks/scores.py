@@ -83,12 +83,19 @@ def evaluate(
     log: Path,
     seed: int = 0,
     guidance_scale: float | None = None,
+    times: list[float] | None = None,
 ) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, at the
     guidance scale ``guidance_scale`` (``None``: the planner config's), in ``out_dir`` (``out_dir_w<w>`` for a w other
-    than 1, see :func:`guidance_dir`), cached (a cached file with another episode count is evaluated again)."""
+    than 1, see :func:`guidance_dir`), cached (a cached file with another episode count is evaluated again).
+    ``times``: the consistency planner's explicit times (one CP point, ``cp_steps == [len(times)]``), in
+    ``out_dir..._t<times>``."""
     if guidance_scale is not None:
         out_dir = guidance_dir(out_dir, guidance_scale)
+    if times is not None:
+        if list(cp_steps) != [len(times)] or dd_steps:
+            raise ValueError(f"explicit times {times} are for one CP point with N = {len(times)}, not {cp_steps}")
+        out_dir = out_dir.with_name(f"{out_dir.name}_t{'-'.join(f'{t:g}' for t in times)}")
     out = out_dir / "results.json"
     cached = load_json(out, {}).get("results")
     if cached and all(r["episodes"] == episodes for r in cached):
@@ -111,6 +118,7 @@ def evaluate(
             "logger.progress=false",
             "eval.draw_plans=false",
             *([] if guidance_scale is None else [f"planner.guidance_scale={guidance_scale}"]),
+            *([] if times is None else [f"planner.times=[{','.join(f'{t:g}' for t in times)}]"]),
         ],
         log,
     )
@@ -122,20 +130,31 @@ def guidance_dir(prefix: Path, w: float) -> Path:
     return prefix if w == 1.0 else prefix.with_name(f"{prefix.name}_w{w:g}")
 
 
-def select_guidance(checkpoint: Path, prefix: Path, method: str, scales: list[float], args, log: Path):
-    """The guidance scale of ``method`` ("cp": N = 2, "dd": N = 20) that scores best on the curve seed over
-    ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every scale's score; one scale is
-    returned as is, unscored."""
-    if len(scales) == 1:
-        return float(scales[0]), []
+def select_guidance(
+    checkpoint: Path,
+    prefix: Path,
+    method: str,
+    scales: list[float],
+    args,
+    log: Path,
+    schedules: list[list[float] | None] = (None,),
+):
+    """The guidance scale of ``method`` ("cp": N = 2, "dd": N = 20) and, for "cp", the consistency times among
+    ``schedules`` (``None``: the default times) that score best together on the curve seed over
+    ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every pair's score: ``(w, times,
+    points)``. One scale and one schedule are returned as they are, unscored."""
+    schedules = list(schedules) if method == "cp" else [None]
+    if len(scales) == 1 and len(schedules) == 1:
+        return float(scales[0]), schedules[0], []
     steps = ([2], []) if method == "cp" else ([], [20])
     episodes = args.cp_guidance_episodes if method == "cp" else args.guidance_episodes
     points = []
-    for w in scales:
-        results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w)
-        points.append({"guidance_scale": float(w), **_score(results, args.curve_seed)})
+    for times in schedules:
+        for w in scales:
+            results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w, times)
+            points.append({"guidance_scale": float(w), "times": times, **_score(results, args.curve_seed)})
     best = max(points, key=lambda p: p["normalized_score_mean"])
-    return best["guidance_scale"], points
+    return best["guidance_scale"], best["times"], points
 
 
 def plateaued(curve: list[dict]) -> bool:
@@ -359,21 +378,31 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N
     # of Figure 2 on --figure-task), 5. behaviour cloning
     student_ckpt = root / "distill" / f"step{best_student['step']}.pt"
-    w_dd, dd_selection = select_guidance(
+    w_dd, _, dd_selection = select_guidance(
         best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log
     )
-    w_cp, cp_selection = select_guidance(
-        student_ckpt, root / f"guidance_cp_step{best_student['step']}", "cp", args.cp_guidance_scales, args, log
+    w_cp, times, cp_selection = select_guidance(
+        student_ckpt,
+        root / f"guidance_cp_step{best_student['step']}",
+        "cp",
+        args.cp_guidance_scales,
+        args,
+        log,
+        [None, *args.cp_times],
     )
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    finals = (
-        (best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd),
-        (student_ckpt, root / f"eval_cp_step{best_student['step']}", cp_steps, [], w_cp),
-    )
+    cp_eval = root / f"eval_cp_step{best_student['step']}"
+    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None)]
+    if times is None:
+        finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None))
+    else:  # N = 2 at the picked times, N = 1 from their first time, any other N of the figure at the default times
+        finals += [(student_ckpt, cp_eval, [2], [], w_cp, times), (student_ckpt, cp_eval, [1], [], w_cp, times[:1])]
+        others = [n for n in cp_steps if n not in (1, 2)]
+        finals += [(student_ckpt, cp_eval, others, [], w_cp, None)] if others else []
     results = [
         r
-        for checkpoint, out_dir, cps, dds, w in finals
-        for r in evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w)
+        for checkpoint, out_dir, cps, dds, w, t in finals
+        for r in evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
     ]
     selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
@@ -396,6 +425,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "ms_per_action": r["ms_per_action_median"],
             "return_mean": r["return_mean"],
             "guidance_scale": r["guidance_scale"],
+            **({"times": r["times"]} if r.get("times") is not None else {}),
             "teacher_steps": best["step"],
             "distill_steps": best_student["step"] if r["method"] == "cp" else None,
             "teacher_batch_size": teacher_batch,
@@ -620,6 +650,15 @@ def main(argv=None):
         help="the same for the consistency planner (default: --guidance-episodes; CP is cheap, and 20 episodes of "
         "one seed's noise stream were 15 points off the 50-episode score: docs/results.md)",
     )
+    parser.add_argument(
+        "--cp-times",
+        nargs="*",
+        default=[],
+        metavar="T1,T2",
+        help="candidate consistency times for CP N = 2 (e.g. 5,0.63), picked with its guidance scale on --curve-seed "
+        "against the default times (80, 2.24); the table's N = 1 then starts from the picked T1 "
+        "(docs/results.md: where the planners start)",
+    )
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument(
@@ -631,6 +670,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.cp_guidance_episodes is None:
         args.cp_guidance_episodes = args.guidance_episodes
+    try:
+        args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
+    except ValueError:
+        parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+    for times in args.cp_times:
+        if len(times) != 2 or not times[0] > times[1] > 0:
+            parser.error(f"--cp-times: each schedule is two decreasing positive times T1,T2, found {times}")
     for name in ("teacher_args", "distill_args"):  # ``preset=X`` (the old way) means --preset X
         preset, rest = split_preset(getattr(args, name))
         if preset is not None and preset != args.preset:
@@ -687,6 +733,7 @@ def main(argv=None):
                 "dd_guidance_scales",
                 "guidance_episodes",
                 "cp_guidance_episodes",
+                "cp_times",
                 "figure_task",
                 "figure_cp_steps",
                 "figure_dd_steps",

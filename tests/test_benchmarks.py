@@ -139,6 +139,18 @@ def test_report_pools_seeds_exactly():
     assert report.gap_standard_error(one_seed) == pytest.approx(np.sqrt(cp.var() / 20 + dd.var() / 20))
 
 
+def test_report_names_explicit_consistency_times():
+    report = _load("report")
+    payload, _ = _payload()
+    row = lambda: next(line for line in report.table(payload).splitlines() if line.startswith("| hopper"))  # noqa: E731
+    assert "(t = " not in row()
+    for e in payload["entries"]:
+        e["guidance_scale"] = 3.0
+        if e["planner"] == "consistency" and e["steps"] == 2:
+            e["times"] = [5.0, 0.63]
+    assert "| 3 / 3 (t = 5, 0.63) |" in row()
+
+
 def test_report_rewrites_only_its_block(tmp_path):
     report = _load("report")
     readme = tmp_path / "README.md"
@@ -228,6 +240,8 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "1",
         "--cp-guidance-episodes",
         "2",
+        "--cp-times",
+        "5,0.63",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
@@ -257,11 +271,17 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert e["settings"] == result["settings"]
     cp = [e for e in result["entries"] if e["planner"] == "consistency"]
     dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
-    for e in cp:  # w picked on the curve seed, two episodes per scale, and the table's rows run at the pick
-        assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0]
+    for e in cp:  # w and the times picked together on the curve seed, two episodes each, the table's rows at the pick
+        assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0, 0.5, 1.0]
+        assert [p["times"] for p in e["guidance_selection"]] == [None, None, [5.0, 0.63], [5.0, 0.63]]
         assert all(p["eval_seed"] == 1000 and p["episodes"] == 2 for p in e["guidance_selection"])
         best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
         assert e["guidance_scale"] == best["guidance_scale"]
+        if best["times"] is not None:  # N = 2 at the picked times, N = 1 from the first of them
+            assert e["times"] == best["times"][: e["steps"]]
+        else:
+            assert "times" not in e
+    assert result["settings"]["cp_times"] == [[5.0, 0.63]]
     assert dd[0]["guidance_selection"] == [] and dd[0]["guidance_scale"] == 1.0
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
