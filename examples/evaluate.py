@@ -56,12 +56,14 @@ class TimedPolicy:
 def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: int, device) -> dict:
     """One (method, N) point over all seeds and episodes."""
     ev = cfg.eval
+    # the first noise level (null: the network's T): for the configured planner only (with eval.compare, the other
+    # planner keeps its default)
+    own = cfg.planner.get("sigma_max") if cfg.planner.method == method else None
+    sigma_max = {} if own is None else {"sigma_max": float(own)}
     if method == "dd":
-        sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0))}
-        if cfg.planner.get("sigma_max") is not None:  # the first noise level (default: the teacher's T)
-            sampler_options["sigma_max"] = float(cfg.planner.sigma_max)
+        sampler_options = {"S_churn": float(cfg.planner.get("S_churn", 0.0)), **sigma_max}
     elif cfg.planner.get("times") is None:
-        sampler_options = {}
+        sampler_options = sigma_max
     else:
         times = [float(t) for t in cfg.planner.times]
         if len(times) != int(num_steps):

@@ -279,6 +279,19 @@ class TestEvaluate:
         with pytest.raises(ValueError, match="planner.times holds 1 times for N = 2"):
             evaluate.run(cfg)
 
+    def test_first_noise_level_and_the_ode_diagnostic(self, student_checkpoint, tmp_path):
+        import evaluate
+
+        small = [*COMMON, "eval.episodes=1", "eval.num_envs=1", "eval.max_episode_steps=3", "eval.plot=false"]
+        compare = ["eval.compare=true", "eval.cp_steps=[2]", "eval.dd_steps=[2]", "planner.sigma_max=5.0"]
+        evaluate.run(compose("evaluate", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *small, *compare]))
+        cp, dd = json.loads((tmp_path / "results.json").read_text())["results"]
+        assert (cp["method"], cp["sigma_max"]) == ("cp", 5.0) and "sigma_max" not in dd  # CP's setting only
+        ode = ["planner.times=[80.0,2.0]", "planner.consistency_function=[student,ode]", "planner.ode_steps=3"]
+        evaluate.run(compose("evaluate", [f"checkpoint={student_checkpoint}", f"run_dir={tmp_path}", *small, *ode]))
+        (row,) = json.loads((tmp_path / "results.json").read_text())["results"]
+        assert row["consistency_function"] == ["student", "ode"] and row["network_calls_per_action"] == 1 + 5
+
     def test_consistency_planner_needs_a_student(self, teacher_checkpoint, tmp_path):
         import evaluate
 

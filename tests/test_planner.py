@@ -16,7 +16,7 @@ from torchrl_cplan.checkpoint import (
     save_checkpoint,
 )
 from torchrl_cplan.data import Normalizer
-from torchrl_cplan.modules import ConsistencyPlanSampler, HeunPlanSampler, karras_sigmas
+from torchrl_cplan.modules import ConsistencyPlanSampler, HeunPlanSampler, consistency_times, karras_sigmas
 
 OBS, ACT, C, H = 11, 3, 4, 8
 
@@ -264,12 +264,16 @@ class TestTrajectoryPlanner:
         same = ("horizon", "history_length", "target_return", "guidance_scale", "in_keys", "out_keys", "goal_key")
         assert all(getattr(cp, k) == getattr(dd, k) for k in same)
 
-    def test_decision_diffuser_first_noise_level(self):
+    def test_both_planners_first_noise_level(self):
         cfg, teacher, student, h, normalizer = make_parts()
         dd = TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=5, sigma_max=5.0)
         expected = karras_sigmas(5, teacher.sigma_min, 5.0).flip(0).tolist()
         assert dd.sampler.sigmas == pytest.approx(expected) and dd.sampler.sigmas[0] == pytest.approx(5.0)
         assert TrajectoryPlanner.decision_diffuser(teacher, h, normalizer, num_steps=5).sampler.sigmas[0] == 80.0
+        cp = TrajectoryPlanner.consistency(student, h, normalizer, num_steps=2, sigma_max=5.0)
+        assert cp.sampler.times == pytest.approx(consistency_times(2, 40, student.sigma_min, 5.0))
+        assert cp.sampler.times[0] == pytest.approx(5.0) and cp.network_calls == 2
+        assert TrajectoryPlanner.consistency(student, h, normalizer, num_steps=2).sampler.times[0] == 80.0
 
     def test_decision_diffuser_churn(self):
         td = TensorDict({"observation_history": torch.randn(3, C + 1, OBS)}, [3])

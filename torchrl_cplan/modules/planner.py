@@ -219,11 +219,15 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         num_steps: int = 2,
         times: Sequence[float] | None = None,
         num_scales: int = 40,
+        sigma_max: float | None = None,
         **kwargs,
     ) -> "TrajectoryPlanner":
-        """The consistency planner: ``num_steps`` consistency steps with the guidance-conditioned student."""
+        """The consistency planner: ``num_steps`` consistency steps with the guidance-conditioned student, at
+        ``times`` or at evenly spaced indices of a ``num_scales`` Karras grid from ``sigma_max`` (default the
+        student's T) down to its ``sigma_min`` (:func:`~torchrl_cplan.modules.sampling.consistency_times`)."""
+        sigma_max = student.sigma_max if sigma_max is None else float(sigma_max)
         sampler = ConsistencyPlanSampler(
-            num_steps, times=times, num_scales=num_scales, sigma_min=student.sigma_min, sigma_max=student.sigma_max
+            num_steps, times=times, num_scales=num_scales, sigma_min=student.sigma_min, sigma_max=sigma_max
         )
         return cls(student, sampler, inverse_dynamics, normalizer, **kwargs)
 

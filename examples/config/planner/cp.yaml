@@ -2,6 +2,7 @@
 method: cp
 num_steps: 2
 times: null           # the N step times t_N > ... (null: evenly spaced indices of the 40-scale Karras grid)
+sigma_max: null       # the first time of that grid (null: the student's T = 80; with eval.compare, CP only)
 guidance_scale: 1.0
 target_return: 1.0     # normalised return-to-go condition
 compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}

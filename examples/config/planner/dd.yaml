@@ -4,5 +4,5 @@ num_steps: 20
 guidance_scale: 1.0
 target_return: 1.0
 S_churn: 0.0           # EDM's stochastic churn (0: the deterministic ODE); with eval.compare, every DD point
-sigma_max: null        # the first noise level of the schedule (null: the teacher's T = 80)
+sigma_max: null        # the first noise level of the schedule (null: the teacher's T = 80; with eval.compare, DD only)
 compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}
