@@ -28,6 +28,7 @@ evaluate:
   - eval.num_envs=10
   - eval.cp_steps=[1,2,4]
   - eval.dd_steps=[5,10]
+  - planner.sigma_max=5.0   # CP's first call at t = 5, not T = 80 (docs/results.md: where the planners start); DD keeps T
 logger: csv
 
 hydra:
