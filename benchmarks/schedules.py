@@ -142,6 +142,45 @@ def series(p: dict) -> str:
     return f"CP N = {p['num_steps']}, {'/'.join(p['consistency_function'])} ({p['ode_steps']} Heun levels)"
 
 
+def schedule(p: dict) -> str:
+    if p["method"] == "dd":
+        return f"Heun, {p['num_steps']} levels from {p['sigma_max']:g}"
+    times = "t = " + ", ".join(f"{t:g}" for t in p["times"])
+    return times if "consistency_function" not in p else f"{times} ({', '.join(p['consistency_function'])})"
+
+
+def planner_name(p: dict) -> str:
+    if p["method"] == "dd":
+        return "DD (teacher)"
+    if "consistency_function" not in p:
+        return "CP (student)"
+    if set(p["consistency_function"]) == {"ode"} and p["ode_steps"] == 1:
+        return "teacher's guided denoiser per step"
+    return f"CP, teacher's ODE ({p['ode_steps']} Heun levels) at the 'ode' steps"
+
+
+def markdown(points: list[dict]) -> str:
+    """The table of every point, in the order given."""
+    lines = [
+        "| planner | schedule | network calls | ms/action | score ± s.e. |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for p in points:
+        lines.append(
+            f"| {planner_name(p)} | {schedule(p)} | {p['network_calls_per_action']} | "
+            f"{p['ms_per_action_median']:.0f} | {p['normalized_score_mean']:.1f} ± {p['normalized_score_stderr']:.1f} |"
+        )
+    episodes = sorted({p["episodes"] for p in points})
+    seeds = sorted({s for p in points for s in p["seeds"]})
+    w = sorted({p["guidance_scale"] for p in points})
+    lines += [
+        "",
+        f"{'/'.join(map(str, episodes))} episodes of seed {','.join(map(str, seeds))} per point, w = "
+        f"{','.join(f'{g:g}' for g in w)}; ms per batched call of {points[0]['num_envs']} environments.",
+    ]
+    return "\n".join(lines)
+
+
 def plot(points: list[dict], path: Path, title: str) -> None:
     import matplotlib
 
@@ -186,6 +225,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--work-dir", default=str(ROOT / "runs" / "schedules"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "schedules.json"))
+    parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
+    parser.add_argument("--block", default="schedules-table", help="the name in the block's markers")
     args = parser.parse_args(argv)
     for spec in args.point:
         parse_point(spec)  # every spec checked before the first hour of evaluation
@@ -202,6 +243,10 @@ def main(argv=None) -> dict:
     )
     write_json(out, payload)
     plot(points, Path(files["plot"]), f"{Path(args.checkpoint).name}, w = {args.guidance_scale}, seed {args.seed}")
+    if args.readme:
+        from report import rewrite_readme
+
+        rewrite_readme(Path(args.readme), markdown(points), args.block)
     for p in points:
         print(
             f"{p['point']:36s} {p['network_calls_per_action']:3d} calls {p['ms_per_action_median']:7.1f} ms "

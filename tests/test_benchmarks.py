@@ -314,6 +314,10 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert calls == [2, 1, 1, 1 + 3, 3]  # Heun over K levels: 2K - 1 guided calls
     assert table["points"][4]["sigma_max"] == 5.0 and table["points"][1]["times"] == [5.0]
     assert all(p["episodes"] == 1 and p["seeds"] == [1000] for p in table["points"])
+    schedules = _load("schedules")
+    text = schedules.markdown(table["points"])
+    assert "| CP (student) | t = 80, 2.2448 | 2 |" in text and "| DD (teacher) | Heun, 2 levels from 5 | 3 |" in text
+    assert "| teacher's guided denoiser per step | t = 5 (ode) | 1 |" in text and "seed 1000" in text
 
 
 def test_schedule_points_are_parsed_with_errors_that_name_them():
