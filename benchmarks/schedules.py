@@ -198,10 +198,14 @@ def plot(points: list[dict], path: Path, title: str) -> None:
             [p["normalized_score_mean"] for p in group],
             yerr=[p["normalized_score_stderr"] for p in group],
             marker="o",
+            linestyle="none",  # points of one series may differ in their later times: no line between them
             capsize=3,
             label=label,
         )
     ax.set_xscale("log")
+    levels = sorted({first_level(p) for p in points})
+    ax.set_xticks(levels, [f"{t:g}" for t in levels], minor=False)
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("first noise level of the schedule (T = 80 is the paper's)")
     ax.set_ylabel("normalised score (± s.e.)")
     ax.set_title(title, fontsize=9)
