@@ -98,8 +98,13 @@ def evaluate(
         out_dir = out_dir.with_name(f"{out_dir.name}_t{'-'.join(f'{t:g}' for t in times)}")
     out = out_dir / "results.json"
     cached = load_json(out, {}).get("results")
-    if cached and all(r["episodes"] == episodes for r in cached):
-        return cached
+    wanted = {("cp", n) for n in cp_steps} | {("dd", n) for n in dd_steps}
+    if (
+        cached
+        and all(r["episodes"] == episodes for r in cached)
+        and {(r["method"], r["num_steps"]) for r in cached} == wanted
+    ):
+        return cached  # the same points over the same episodes (each folder has one seed and one w)
     run(
         [
             sys.executable,
