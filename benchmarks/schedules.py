@@ -190,7 +190,7 @@ def plot(points: list[dict], path: Path, title: str) -> None:
     groups: dict[str, list[dict]] = {}
     for p in points:
         groups.setdefault(series(p), []).append(p)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
     for label, group in sorted(groups.items()):
         group = sorted(group, key=first_level)
         ax.errorbar(
@@ -210,7 +210,7 @@ def plot(points: list[dict], path: Path, title: str) -> None:
     ax.set_ylabel("normalised score (± s.e.)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))  # outside: the points fill the axes
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
