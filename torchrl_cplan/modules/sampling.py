@@ -421,7 +421,7 @@ class ODEConsistencySampler:
         """Network forward passes per plan (a guided teacher call counts once: one batched forward)."""
         return sum(2 * self.ode_steps - 1 if f == "ode" else 1 for f in self.functions)
 
-    def _ode(self, x: torch.Tensor, t: float, return_to_go, guidance_scale, inpaint) -> torch.Tensor:
+    def _ode(self, x: torch.Tensor, t: float, *, return_to_go=None, guidance_scale=None, inpaint=None) -> torch.Tensor:
         levels = [t] if self.ode_steps == 1 else karras_sigmas(self.ode_steps, self.sigma_min, t, self.rho).flip(0)
         return heun_sampler(
             self.teacher,
@@ -445,19 +445,24 @@ class ODEConsistencySampler:
         deterministic: bool = False,
         validate_args: bool = True,
     ) -> torch.Tensor:
-        if validate_args:
-            check_finite("noise", noise)
-        inpaint = inpaint if inpaint is not None else (lambda y: y)
-        x = self.times[0] * noise
-        for k, (t, function) in enumerate(zip(self.times, self.functions)):
-            if k:
-                x = x + math.sqrt(t**2 - self.sigma_min**2) * _noise_like(x, generator, deterministic)
-            if function == "ode":
-                x = self._ode(x, t, return_to_go, guidance_scale, inpaint)
-            else:
-                kwargs = {} if guidance_scale is None else {"guidance_scale": guidance_scale}
-                x = model(inpaint(x), _full_sigma(t, x), return_to_go=return_to_go, **kwargs)
-        return inpaint(x)
+        steps = iter(zip(self.times, self.functions))  # consistency_sampler calls f once per time, in order
+
+        def f(x: torch.Tensor, t: torch.Tensor, **kwargs) -> torch.Tensor:
+            level, function = next(steps)
+            return model(x, t, **kwargs) if function == "student" else self._ode(x, level, inpaint=inpaint, **kwargs)
+
+        return consistency_sampler(
+            f,
+            self.times[0] * noise,
+            self.times,
+            return_to_go=return_to_go,
+            guidance_scale=guidance_scale,
+            inpaint=inpaint,
+            generator=generator,
+            deterministic=deterministic,
+            sigma_min=self.sigma_min,
+            validate_args=validate_args,
+        )
 
     def __repr__(self) -> str:
         return (
