@@ -24,13 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
+from scores import run  # noqa: E402  (the command, appended to its log, then run from the repository root)
 
 
 def parse_point(spec: str) -> dict:
@@ -98,10 +98,7 @@ def evaluate(spec: str, args) -> dict:
             "eval.draw_plans=false",
         ]
         run_dir.mkdir(parents=True, exist_ok=True)
-        with open(run_dir.parent / f"{run_dir.name}.log", "a") as log:
-            log.write(f"\n$ {' '.join(cmd)}\n")
-            log.flush()
-            subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, check=True)
+        run(cmd, run_dir.parent / f"{run_dir.name}.log")
     summary = json.loads(out.read_text())
     (r,) = summary["results"]
     return {
