@@ -49,6 +49,9 @@ COLUMNS = (
     ("consistency", 2, "CP N=2"),
     ("behaviour_cloning", None, "BC"),
 )
+# shown where a results file has it (benchmarks/scores.py --teacher-denoiser): the teacher's guided denoiser called at
+# the student's w and times, the no-distillation baseline of two calls
+TEACHER_DENOISER = ("teacher_denoiser", 2, "teacher's denoiser N=2")
 
 
 def pooled(entries: list[dict]) -> tuple[float, float, int]:
@@ -128,16 +131,21 @@ def table(payload: dict) -> str:
     entries = payload["entries"]
     tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
     tasks += sorted({e["task"] for e in entries} - set(tasks))
+    columns = list(COLUMNS)
+    if any(e["planner"] == TEACHER_DENOISER[0] for e in entries):
+        columns.insert(3, TEACHER_DENOISER)
+    timed = {("decision_diffuser", 20): "DD20", ("consistency", 2): "CP2", TEACHER_DENOISER[:2]: "denoiser2"}
+    timed = {key: short for key, short in timed.items() if key in {c[:2] for c in columns}}
     head = [
         "task",
         "seeds",
         "teacher / student steps",
         "teacher samples / paper's",
         "w DD20 / CP2",
-        *(c[2] for c in COLUMNS),
+        *(c[2] for c in columns),
         "CP2 − DD20 ± s.e.",
         "CP2 − BC",
-        "ms/action DD20 / CP2",
+        "ms/action " + " / ".join(timed.values()),
         "paper DD / CP / BC",
     ]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
@@ -149,7 +157,7 @@ def table(payload: dict) -> str:
             {e["distill_steps"] for e in rows if e["planner"] == "consistency" and e.get("distill_steps") is not None}
         )
         values, means = [], {}
-        for planner, steps, _ in COLUMNS:
+        for planner, steps, _ in columns:
             found = cell(rows, planner, steps)
             if not found:
                 values.append("–")
@@ -171,7 +179,7 @@ def table(payload: dict) -> str:
         picked = sorted({tuple(e["times"]) for e in cell(rows, "consistency", 2) if e.get("times")})
         if picked:  # explicit consistency times (benchmarks/scores.py --cp-times): the default is 80, 2.24
             w += " (t = " + "; ".join(", ".join(f"{t:g}" for t in times) for times in picked) + ")"
-        ms = [cell(rows, p, n) for p, n in (("decision_diffuser", 20), ("consistency", 2))]
+        ms = [cell(rows, p, n) for p, n in timed]
         ms = " / ".join(f"{sorted(e['ms_per_action'] for e in m)[len(m) // 2]:.0f}" if m else "–" for m in ms)
         paper = PAPER.get(task, {})
         ref = " / ".join("–" if paper.get(k) is None else f"{paper[k]:.1f}" for k in ("dd", "cp", "bc"))

@@ -56,6 +56,16 @@ TASKS = {  # task -> default training seeds: 3 on hopper-medium-expert (the pape
 }
 
 
+
+
+def planner_of(result: dict) -> str:
+    """The results file's planner name of one ``evaluate.py`` result (the teacher's ODE in the student's place is
+    its own planner)."""
+    if result["method"] == "dd":
+        return "decision_diffuser"
+    return "consistency" if result.get("consistency_function") is None else "teacher_denoiser"
+
+
 def run(cmd: list[str], log: Path) -> None:
     with open(log, "a") as f:
         f.write(f"\n$ {' '.join(cmd)}\n")
@@ -84,12 +94,14 @@ def evaluate(
     seed: int = 0,
     guidance_scale: float | None = None,
     times: list[float] | None = None,
+    overrides: tuple[str, ...] = (),
 ) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, at the
     guidance scale ``guidance_scale`` (``None``: the planner config's), in ``out_dir`` (``out_dir_w<w>`` for a w other
     than 1, see :func:`guidance_dir`), cached (a cached file with another episode count is evaluated again).
     ``times``: the consistency planner's explicit times (one CP point, ``cp_steps == [len(times)]``), in
-    ``out_dir..._t<times>``."""
+    ``out_dir..._t<times>``. ``overrides``: further hydra overrides of ``evaluate.py`` (``out_dir`` must tell them
+    apart: the cache does not)."""
     if guidance_scale is not None:
         out_dir = guidance_dir(out_dir, guidance_scale)
     if times is not None:
@@ -124,6 +136,7 @@ def evaluate(
             "eval.draw_plans=false",
             *([] if guidance_scale is None else [f"planner.guidance_scale={guidance_scale}"]),
             *([] if times is None else [f"planner.times=[{','.join(f'{t:g}' for t in times)}]"]),
+            *overrides,
         ],
         log,
     )
@@ -409,6 +422,19 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         for checkpoint, out_dir, cps, dds, w, t in finals
         for r in evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
     ]
+    if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
+        results += evaluate(
+            student_ckpt,
+            root / f"eval_teacher_denoiser_step{best_student['step']}",
+            args,
+            [2],
+            [],
+            args.episodes,
+            log,
+            guidance_scale=w_cp,
+            times=times,
+            overrides=("planner.consistency_function=[ode,ode]", "planner.ode_steps=1"),
+        )
     selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
@@ -421,7 +447,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     entries = [
         {
             "task": task,
-            "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]],
+            "planner": planner_of(r),
             "steps": r["num_steps"],
             "normalized_score_mean": r["normalized_score_mean"],
             "normalized_score_std": r["normalized_score_std"],
@@ -432,10 +458,11 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "guidance_scale": r["guidance_scale"],
             **({"times": r["times"]} if r.get("times") is not None else {}),
             "teacher_steps": best["step"],
-            "distill_steps": best_student["step"] if r["method"] == "cp" else None,
+            "distill_steps": best_student["step"] if planner_of(r) == "consistency" else None,
             "teacher_batch_size": teacher_batch,
             "stopped": stops,
-            "guidance_selection": selection[r["method"]],
+            # the teacher's denoiser takes the student's pick (w and times) as it is
+            "guidance_selection": selection[r["method"]] if planner_of(r) != "teacher_denoiser" else [],
         }
         for r in results
     ]
@@ -664,6 +691,12 @@ def main(argv=None):
         "against the default times (80, 2.24); the table's N = 1 then starts from the picked T1 "
         "(docs/results.md: where the planners start)",
     )
+    parser.add_argument(
+        "--teacher-denoiser",
+        action="store_true",
+        help="also evaluate the teacher's guided denoiser called at the student's picked w and times (N = 2, no "
+        "distillation: the baseline of docs/results.md, where the planners start)",
+    )
     parser.add_argument("--data-steps", type=int, default=None, help="dataset size (default: the paper's Table 4)")
     parser.add_argument("--policies", default=os.environ.get("TORCHRL_CPLAN_POLICIES", "../shared/behavior_policies"))
     parser.add_argument(
@@ -739,6 +772,7 @@ def main(argv=None):
                 "guidance_episodes",
                 "cp_guidance_episodes",
                 "cp_times",
+                "teacher_denoiser",
                 "figure_task",
                 "figure_cp_steps",
                 "figure_dd_steps",

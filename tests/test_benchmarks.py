@@ -151,6 +151,22 @@ def test_report_names_explicit_consistency_times():
     assert "| 3 / 3 (t = 5, 0.63) |" in row()
 
 
+def test_report_adds_the_teacher_denoiser_column_only_where_measured():
+    report = _load("report")
+    payload, _ = _payload()
+    head = lambda: report.table(payload).splitlines()[0]  # noqa: E731
+    assert "denoiser" not in head() and head().endswith("| ms/action DD20 / CP2 | paper DD / CP / BC |")
+    base = next(e for e in payload["entries"] if e["planner"] == "consistency" and e["steps"] == 2)
+    payload["entries"].append({**base, "planner": "teacher_denoiser", "normalized_score_mean": 77.7, "episodes": 20})
+    payload["entries"][-1].update(normalized_score_std=0.0, ms_per_action=58.0, distill_steps=None)
+    lines = report.table(payload).splitlines()
+    assert "| CP N=2 | teacher's denoiser N=2 | BC |" in lines[0] and "| ms/action DD20 / CP2 / denoiser2 |" in lines[0]
+    row = next(line for line in lines if line.startswith("| hopper"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[lines[0].split("|")[1:-1].index(" teacher's denoiser N=2 ")].startswith("77.7 ± ")
+    assert cells[-2].endswith(" / 58")
+
+
 def test_report_rewrites_only_its_block(tmp_path):
     report = _load("report")
     readme = tmp_path / "README.md"
@@ -242,6 +258,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "2",
         "--cp-times",
         "5,0.63",
+        "--teacher-denoiser",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
@@ -250,7 +267,13 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     assert result["settings"]["distill_distance"] == "pseudo_huber"
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
-    assert got == {("decision_diffuser", 2), ("consistency", 1), ("consistency", 2), ("behaviour_cloning", None)}
+    assert got == {
+        ("decision_diffuser", 2),
+        ("consistency", 1),
+        ("consistency", 2),
+        ("teacher_denoiser", 2),
+        ("behaviour_cloning", None),
+    }
     for e in result["entries"]:
         assert {
             "task",
@@ -281,7 +304,11 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
             assert e["times"] == best["times"][: e["steps"]]
         else:
             assert "times" not in e
-    assert result["settings"]["cp_times"] == [[5.0, 0.63]]
+    assert result["settings"]["cp_times"] == [[5.0, 0.63]] and result["settings"]["teacher_denoiser"]
+    (denoiser,) = [e for e in result["entries"] if e["planner"] == "teacher_denoiser"]  # at the student's pick
+    cp2 = next(e for e in cp if e["steps"] == 2)
+    assert (denoiser["guidance_scale"], denoiser.get("times")) == (cp2["guidance_scale"], cp2.get("times"))
+    assert denoiser["distill_steps"] is None and denoiser["guidance_selection"] == []
     assert dd[0]["guidance_selection"] == [] and dd[0]["guidance_scale"] == 1.0
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
