@@ -56,8 +56,6 @@ TASKS = {  # task -> default training seeds: 3 on hopper-medium-expert (the pape
 }
 
 
-
-
 def planner_of(result: dict) -> str:
     """The results file's planner name of one ``evaluate.py`` result (the teacher's ODE in the student's place is
     its own planner)."""
