@@ -7,7 +7,9 @@ backward, Adam, the target's soft update and the student's EMA), for the cpu and
 - ``fp32``: float32 eager (the default of the presets before ``long``);
 - ``bf16``: ``torch.autocast(bfloat16)`` around the losses (float32 master weights; AMX / AVX-512 bf16 on this CPU);
 - ``compile`` / ``bf16+compile``: the networks under ``torch.compile`` (inductor; what ``train.compile=true`` does);
-- ``fused-adam``: ``torch.optim.Adam(fused=True)`` (``foreach`` is already the default where supported).
+- ``fused-adam``: ``torch.optim.Adam(fused=True)`` (``foreach`` is already the default where supported);
+- ``bf16-inference`` (distillation only): bf16 autocast of the no-grad half of the step alone, the teacher's Heun
+  step and the target network (``train.inference_amp=true``); the student trains in float32.
 
 Timing: the options are built once, warmed up (the first two steps, which include compilation: reported as
 ``first_steps_s``), then timed in interleaved rounds of ``--steps`` steps on pre-sampled batches; the median round is
@@ -44,7 +46,8 @@ from torchrl_cplan.training import ExponentialMovingAverage, warmup_schedule  # 
 from _common import header, write_json  # noqa: E402
 
 NETWORKS = {"cpu": {"dim": 32, "dim_mults": (1, 2, 4)}, "paper": {"dim": 128, "dim_mults": (1, 4, 8)}}
-OPTIONS = ("fp32", "bf16", "compile", "bf16+compile", "fused-adam")
+OPTIONS = ("fp32", "bf16", "compile", "bf16+compile", "fused-adam", "bf16-inference")
+DISTILL_ONLY = ("bf16-inference",)
 HISTORY, HORIZON = 8, 32
 # The optimiser of each stage as the cpu and long presets run it (examples/config/{train_teacher,distill}_long.yaml).
 STAGE_OPTIM = {
@@ -59,7 +62,7 @@ class Stage:
     def __init__(self, stage: str, cfg: dict, option: str, device: torch.device, seed: int, teacher_state=None):
         torch.manual_seed(seed)
         self.stage, self.device = stage, device
-        self.amp = option.startswith("bf16")
+        self.amp = option in ("bf16", "bf16+compile")  # autocast around the whole loss
         teacher = build_teacher(cfg).to(device)
         if teacher_state is not None:
             teacher.load_state_dict(teacher_state)
@@ -74,7 +77,12 @@ class Stage:
                 self.inverse_dynamics.compile()
         else:
             student = ConsistencyPrecond.from_teacher(teacher)
-            self.loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=HISTORY).to(device)
+            self.loss = GuidedConsistencyDistillationLoss(
+                student,
+                teacher,
+                history_length=HISTORY,
+                inference_dtype=torch.bfloat16 if option == "bf16-inference" else None,
+            ).to(device)
             self.target_updater = SoftUpdate(self.loss, eps=0.95)
             self.trained = [student]
             params = [p for p in self.loss.parameters() if p.requires_grad]
@@ -133,7 +141,7 @@ def measure(args, data, normalizer, stage: str, network: str, device: torch.devi
     batches = [(windows.sample(), transitions.sample()) for _ in range(4)]
     teacher_state = build_teacher(cfg).state_dict() if stage == "distill" else None  # every option: one teacher
     built, rows = {}, []
-    for option in args.options:
+    for option in [o for o in args.options if stage == "distill" or o not in DISTILL_ONLY]:
         start = time.perf_counter()
         built[option] = Stage(stage, cfg, option, device, seed=0, teacher_state=teacher_state)
         for b in batches[:2]:

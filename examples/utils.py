@@ -47,6 +47,8 @@ def setup(cfg: DictConfig) -> DistributedContext:
 def training_path(train_cfg: DictConfig, device: torch.device) -> str:
     """What a training run executes, in words: device, precision, compilation and threads."""
     precision = "bf16 autocast (float32 weights)" if train_cfg.get("amp") else "float32"
+    if train_cfg.get("inference_amp") and not train_cfg.get("amp"):
+        precision += " (the teacher step and target in bf16 autocast)"
     compiled = "torch.compile (inductor)" if train_cfg.get("compile") else "eager"
     return f"{device}, {precision}, {compiled}, {torch.get_num_threads()} threads"
 

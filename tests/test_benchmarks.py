@@ -504,6 +504,7 @@ def test_train_throughput_smoke(tmp_path, monkeypatch):
             "fp32",
             "bf16",
             "fused-adam",
+            "bf16-inference",
             "--batch-cpu",
             "8",
             "--rounds",
@@ -527,8 +528,8 @@ def test_train_throughput_smoke(tmp_path, monkeypatch):
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
     assert [(e["stage"], e["option"]) for e in result["entries"]] == [
-        (stage, option) for stage in ("teacher", "distill") for option in ("fp32", "bf16", "fused-adam")
-    ]
+        ("teacher", option) for option in ("fp32", "bf16", "fused-adam")
+    ] + [("distill", option) for option in ("fp32", "bf16", "fused-adam", "bf16-inference")]  # distillation only
     for e in result["entries"]:
         assert e["batch"] == 8 and len(e["rounds_steps_per_s"]) == 2 and e["samples_per_s"] > 0
         assert e["first_steps_s"] > 0 and e["loss_steps"] == 3 and e["loss_after"] > 0

@@ -183,12 +183,27 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
             "train.amp=true",
         ],
     )
+    proc = run_example(  # the teacher step and the target alone in bf16
+        "distill.py",
+        [
+            f"teacher_checkpoint={teacher_checkpoint}",
+            *COMMON,
+            f"run_dir={tmp_path / 'i'}",
+            "train.steps=4",
+            "replay_buffer.batch_size=8",
+            "loss.num_scales=8",
+            "train.inference_amp=true",
+        ],
+    )
+    assert "float32 (the teacher step and target in bf16 autocast)" in proc.stdout + proc.stderr
     for stage, run, key, loss in (
         ("teacher", "t", "teacher", "loss_edm"),
         ("distill", "d", "student", "loss_consistency"),
+        ("distill", "i", "student", "loss_consistency"),
     ):
         ckpt = load_checkpoint(tmp_path / run / "checkpoint.pt")
-        assert ckpt["config"]["train"]["amp"] is True
+        train = ckpt["config"]["train"]
+        assert train["amp"] is (run != "i") and train.get("inference_amp", False) is (run == "i")
         assert all(v.dtype == torch.float32 for v in ckpt[key].values() if v.is_floating_point())
         rows = (tmp_path / run / "logs" / stage / "scalars" / "train" / f"{loss}.csv").read_text().split()
         values = [float(r.split(",")[-1]) for r in rows]

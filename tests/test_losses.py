@@ -241,6 +241,35 @@ class TestGuidedConsistencyDistillationLoss:
             ratio = x_in[:4, : C + 1] / hist  # c_in(t) * history, same per sample
             assert torch.allclose(ratio, ratio[:, :1, :1].expand_as(ratio), rtol=1e-4)
 
+    def test_inference_dtype_autocasts_the_no_grad_calls_only(self):
+        teacher, student = teacher_and_student()
+        autocast = []  # per network call: (grad enabled, autocast on, its dtype)
+        for module in (teacher.model, student.model):
+            module.register_forward_pre_hook(
+                lambda m, args: autocast.append(
+                    (torch.is_grad_enabled(), torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"))
+                )
+            )
+        td, out = windows(6), {}
+        for dtype in (None, torch.bfloat16):
+            loss = GuidedConsistencyDistillationLoss(
+                student, teacher, history_length=C, num_scales=10, inference_dtype=dtype, reduction="none"
+            )
+            autocast.clear()
+            torch.manual_seed(5)
+            out[dtype] = loss(td)["loss_consistency"]
+            # teacher Heun (2 calls) and target under no_grad, then the student's forward with grad
+            assert [g for g, _, _ in autocast] == [False, False, False, True]
+            assert [on for _, on, _ in autocast] == [dtype is not None] * 3 + [False]
+        assert all(d == torch.bfloat16 for _, _, d in autocast[:3])
+        assert out[torch.bfloat16].dtype == torch.float32
+        out[torch.bfloat16].sum().backward()
+        assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in loss.parameters())
+        # the same draws: bf16 changes the target by its rounding only
+        torch.testing.assert_close(out[torch.bfloat16], out[None], rtol=0.1, atol=1e-3)
+        with pytest.raises(TypeError, match="inference_dtype"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, inference_dtype="bf16")
+
     def test_euler_solver_and_reduction_none_and_nested_keys(self):
         teacher, student = teacher_and_student()
         loss = GuidedConsistencyDistillationLoss(

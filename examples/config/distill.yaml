@@ -44,6 +44,7 @@ optim:
 train:
   steps: 1500
   amp: false
+  inference_amp: false  # bf16 autocast of the no-grad teacher step and target network only (train.amp: all)
   compile: false
   checkpoint_every: 500
 

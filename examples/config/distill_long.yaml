@@ -46,6 +46,7 @@ optim:
 train:
   steps: 8000
   amp: false
+  inference_amp: false  # bf16 autocast of the no-grad teacher step and target network only (train.amp: all)
   compile: false
   checkpoint_every: 500
 

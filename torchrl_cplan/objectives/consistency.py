@@ -46,6 +46,10 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         next_state_weight: the weight of the next-state row ``C + 1`` (the one the inverse dynamics reads) in the
             row mean of the distance; 1 (the default, the paper's) is the plain mean, the authors' code uses 10.
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+        inference_dtype: run the no-grad half of the step (the teacher's ODE step and the target network) under
+            ``torch.autocast`` in this dtype (e.g. ``torch.bfloat16``), their outputs cast back to the data's
+            dtype; the student's forward and backward stay as the caller runs them. ``None`` (the default): no
+            autocast of its own.
         validate_args: check that the inputs and the loss are finite (a device sync per call); ``None``: the
             class default (on, see :class:`~torchrl_cplan._utils.ValidateArgs`). Shapes are always checked.
 
@@ -80,6 +84,7 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         goal_conditioned: bool = False,
         next_state_weight: float = 1.0,
         reduction: str = "mean",
+        inference_dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
     ):
         super().__init__()
@@ -106,6 +111,9 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         self.weighting = weighting
         self.goal_conditioned = bool(goal_conditioned)
         self.reduction = reduction
+        if inference_dtype is not None and not isinstance(inference_dtype, torch.dtype):
+            raise TypeError(f"inference_dtype must be a torch.dtype or None, found {inference_dtype!r}.")
+        self.inference_dtype = inference_dtype
         self.register_buffer("sigmas", karras_sigmas(num_scales, teacher.sigma_min, teacher.sigma_max))
 
         self.convert_to_functional(student, "student_network", create_target_params=True)
@@ -147,12 +155,15 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         )
         # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
         x_next = self._known(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), x0)
-        with torch.no_grad():
+        inference = torch.autocast(
+            device.type, dtype=self.inference_dtype or torch.bfloat16, enabled=self.inference_dtype is not None
+        )
+        with torch.no_grad(), inference:
             # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
             with self.teacher_network_params.to_module(self.teacher_network):
-                x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, x0)
+                x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, x0).to(dtype)
             with self.target_student_network_params.to_module(self.student_network):
-                target = self.student_network(x_hat, t_n, return_to_go=return_to_go, guidance_scale=w)
+                target = self.student_network(x_hat, t_n, return_to_go=return_to_go, guidance_scale=w).to(dtype)
         with self.student_network_params.to_module(self.student_network):
             prediction = self.student_network(x_next, t_next, return_to_go=return_to_go, guidance_scale=w)
         rows = next_state_row_weights(x0.shape[-2], self.history_length, self.next_state_weight, x0.device)
