@@ -578,3 +578,33 @@ def test_validation_overhead_smoke(tmp_path):
     assert {"command", "machine", "versions", "entries"} <= set(result)
     assert [(e["method"], e["num_steps"], e["batch"]) for e in result["entries"]] == [("cp", 2, 2), ("dd", 2, 2)]
     assert all(e["ms_validate_on"] > 0 and e["ms_validate_off"] > 0 and e["calls_each"] == 2 for e in result["entries"])
+
+
+def test_return_condition_by_episode_step(tmp_path, monkeypatch):
+    """benchmarks/return_condition.py against the return-to-go summed by hand (both episodes terminate: no tails)."""
+    import numpy as np
+
+    from torchrl_cplan.data import load_dataset
+    from torchrl_cplan.data._synthetic import write_synthetic_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("TORCHRL_CPLAN_CACHE", str(tmp_path / "cache"))
+    write_synthetic_minari("test/rtg-v0", [30, 20], terminated=[True, True])
+    condition = _load("return_condition")
+    out = tmp_path / "rc.json"
+    condition.main(["--datasets", "test/rtg-v0", "--steps", "0", "25", "40", "--gamma", "0.9", "--out", str(out)])
+    (entry,) = json.loads(out.read_text())["entries"]
+    rewards = load_dataset("test/rtg-v0").steps["next", "reward"].reshape(-1).double().numpy()
+    returns = []
+    for start, length in ((0, 30), (30, 20)):
+        r = rewards[start : start + length]
+        returns.append([sum(0.9**j * x for j, x in enumerate(r[k:])) for k in range(length)])
+    flat = np.concatenate(returns)
+    normalised = [(np.asarray(g) - flat.min()) / (flat.max() - flat.min()) for g in returns]
+    step0, step25, step40 = entry["by_step"]
+    assert step0["states"] == 2 and step0["max"] == pytest.approx(max(normalised[0][0], normalised[1][0]), abs=1e-6)
+    assert step0["mean"] == pytest.approx((normalised[0][0] + normalised[1][0]) / 2, abs=1e-6)
+    assert step25["states"] == 1 and step25["max"] == pytest.approx(normalised[0][25], abs=1e-6)  # episode 0 only
+    assert step40["states"] == 0 and step40["max"] is None
+    assert entry["all_states"]["max"] == pytest.approx(1.0) and entry["all_states"]["states"] == 50
+    assert out.with_suffix(".png").is_file()
