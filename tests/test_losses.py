@@ -269,6 +269,12 @@ class TestGuidedConsistencyDistillationLoss:
         torch.testing.assert_close(out[torch.bfloat16], out[None], rtol=0.1, atol=1e-3)
         with pytest.raises(TypeError, match="inference_dtype"):
             GuidedConsistencyDistillationLoss(student, teacher, history_length=C, inference_dtype="bf16")
+        # without inference_dtype, a caller's autocast (train.amp) still covers every call
+        loss = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        autocast.clear()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss(td)
+        assert [on for _, on, _ in autocast] == [True] * 4
 
     def test_euler_solver_and_reduction_none_and_nested_keys(self):
         teacher, student = teacher_and_student()

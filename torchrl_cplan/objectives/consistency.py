@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from torchrl.objectives import LossModule
@@ -155,8 +157,11 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         )
         # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
         x_next = self._known(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), x0)
-        inference = torch.autocast(
-            device.type, dtype=self.inference_dtype or torch.bfloat16, enabled=self.inference_dtype is not None
+        # (no context of its own without inference_dtype: autocast(enabled=False) would switch off a caller's autocast)
+        inference = (
+            contextlib.nullcontext()
+            if self.inference_dtype is None
+            else torch.autocast(device.type, dtype=self.inference_dtype)
         )
         with torch.no_grad(), inference:
             # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
