@@ -777,7 +777,7 @@ def main(argv=None):
             )
         }
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
-            e["command"], e["settings"] = now["command"], settings
+            e["command"], e["settings"], e["versions"] = now["command"], settings, now["versions"]
         payload["entries"].extend(entries)
         payload["settings"] = settings  # the latest invocation's; each entry keeps its own
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})

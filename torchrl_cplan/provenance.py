@@ -48,11 +48,20 @@ def _cpu_model() -> str:
 
 
 def versions() -> dict:
-    """Versions of python, torch, torchrl, tensordict and this package."""
+    """Versions of python, torch, torchrl, tensordict, this package, and of the simulators that make the data
+    (gymnasium, mujoco, minari; ``None`` where one is not installed): a score depends on all of them."""
+    from importlib import metadata
+
     import tensordict
     import torchrl
 
     import torchrl_cplan
+
+    def installed(name: str) -> str | None:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
 
     return {
         "python": sys.version.split()[0],
@@ -60,6 +69,7 @@ def versions() -> dict:
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
         "torchrl_cplan": torchrl_cplan.__version__,
+        **{name: installed(name) for name in ("gymnasium", "mujoco", "minari")},
     }
 
 
