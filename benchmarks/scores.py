@@ -404,7 +404,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.cp_guidance_scales,
         args,
         log,
-        [None, *args.cp_times],
+        [None, *args.cp_times] if args.cp_default_times else args.cp_times,
     )
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
     cp_eval = root / f"eval_cp_step{best_student['step']}"
@@ -690,6 +690,13 @@ def main(argv=None):
         "(docs/results.md: where the planners start)",
     )
     parser.add_argument(
+        "--cp-default-times",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the default times among the --cp-times candidates (--no-cp-default-times: pick among --cp-times "
+        "only, e.g. a schedule picked on another seed and held fixed)",
+    )
+    parser.add_argument(
         "--teacher-denoiser",
         action="store_true",
         help="also evaluate the teacher's guided denoiser called at the student's picked w and times (N = 2, no "
@@ -710,6 +717,8 @@ def main(argv=None):
         args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
     except ValueError:
         parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+    if not args.cp_default_times and not args.cp_times:
+        parser.error("--no-cp-default-times needs at least one --cp-times schedule")
     for times in args.cp_times:
         if len(times) != 2 or not times[0] > times[1] > 0:
             parser.error(f"--cp-times: each schedule is two decreasing positive times T1,T2, found {times}")
@@ -770,6 +779,7 @@ def main(argv=None):
                 "guidance_episodes",
                 "cp_guidance_episodes",
                 "cp_times",
+                "cp_default_times",
                 "teacher_denoiser",
                 "figure_task",
                 "figure_cp_steps",

@@ -608,3 +608,10 @@ def test_return_condition_by_episode_step(tmp_path, monkeypatch):
     assert step40["states"] == 0 and step40["max"] is None
     assert entry["all_states"]["max"] == pytest.approx(1.0) and entry["all_states"]["states"] == 50
     assert out.with_suffix(".png").is_file()
+
+
+def test_scores_without_default_times_needs_a_schedule(capsys):
+    scores = _load("scores")
+    with pytest.raises(SystemExit):
+        scores.main(["--tasks", "pointmaze-umaze", "--no-cp-default-times", "--replot"])
+    assert "--no-cp-default-times needs at least one --cp-times schedule" in capsys.readouterr().err
