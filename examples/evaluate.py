@@ -103,6 +103,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             num_envs=num_envs,
             parallel=ev.parallel,
             max_episode_steps=ev.max_episode_steps,
+            return_condition=str(cfg.planner.get("return_condition", "fixed")),
+            return_stats=checkpoint.get("return_stats"),
             device=device,
         ) as env,
         progress_bar(
@@ -143,6 +145,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "num_steps": int(num_steps),
         "guidance_scale": float(cfg.planner.guidance_scale),
         "target_return": float(cfg.planner.target_return),
+        "return_condition": str(cfg.planner.get("return_condition", "fixed")),
         "network_calls_per_action": planner.network_calls,
         **sampler_options,
         "episodes": int(len(returns)),

@@ -141,8 +141,20 @@ class TestWindows:
         assert not torch.allclose(raw_a[~terminated_rows], raw_b[~terminated_rows], atol=1e-4)
         with pytest.raises(ValueError, match="truncation"):
             return_to_go(data, truncation="drop")
+        with pytest.raises(ValueError, match="truncation='ignore'"):
+            return_to_go(data, gamma=1.0)  # the bootstrapped tail diverges
         with pytest.raises(ValueError, match="gamma"):
-            return_to_go(data, gamma=1.0)
+            return_to_go(data, gamma=1.5)
+
+    def test_undiscounted_return_to_go_is_the_suffix_sum(self, dataset):
+        """gamma = 1 with truncation "ignore": G_k = r_k + ... + r_{T-1}, so G_0 is the episode's return."""
+        data, episodes = dataset
+        rtg, stats = return_to_go(data, gamma=1.0, truncation="ignore")
+        raw = rtg[:, 0].double() * (stats["max"] - stats["min"]) + stats["min"]
+        expected = np.concatenate([np.cumsum(ep.rewards[::-1].astype(np.float64))[::-1] for ep in episodes])
+        np.testing.assert_allclose(raw.numpy(), expected, rtol=1e-6, atol=1e-4)
+        starts = data.episodes["start"]
+        np.testing.assert_allclose(raw[starts].numpy(), [ep.rewards.sum() for ep in episodes], rtol=1e-6)
 
     def test_seeded_sampling_is_reproducible(self, dataset):
         data, _ = dataset

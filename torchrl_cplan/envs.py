@@ -24,8 +24,10 @@ from typing import Any, Mapping
 
 import numpy as np
 import torch
+from torchrl.envs.transforms import TargetReturn
 
 __all__ = [
+    "ReturnToGoCondition",
     "eval_env",
     "first_episode_mask",
     "first_episode_returns",
@@ -75,6 +77,49 @@ def make_gym_env(gym_id: str, gym_kwargs: Mapping | None = None, max_episode_ste
     return GymEnv(gym_id, device=device, **kwargs)
 
 
+class ReturnToGoCondition(TargetReturn):
+    """The planner's return condition, updated by the rewards received (TorchRL's ``TargetReturn``,
+    ``mode="reduce"``, in the data's normalised units).
+
+    The condition starts at ``target_return`` (normalised, in [0, 1]) at every reset and follows the
+    return-to-go recursion of the data it was trained on, ``G_{k+1} = (G_k - r_k) / gamma`` in raw units
+    (``G = min + g (max - min)`` with ``return_stats``' ``gamma``, ``min``, ``max``), clamped to [0, 1]. With
+    the undiscounted return-to-go (``gamma = 1``, truncation ``"ignore"``) it is the return still to collect
+    to reach the target: the condition of Decision Transformer and of a public Decision Diffuser reproduction
+    on halfcheetah. The paper's planner keeps the target fixed instead (no transform).
+
+    Args:
+        target_return (float): the normalised condition at a reset.
+        return_stats (Mapping): the checkpoint's ``return_stats`` (``gamma``, ``min``, ``max``).
+        in_key: the reward key. Defaults to ``"reward"``.
+        out_key: the condition key the planner reads (its ``target_return_key``). Defaults to
+            ``"target_return"``.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> stats = {"gamma": 1.0, "min": 0.0, "max": 100.0}  # CartPole pays 1 per step
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), ReturnToGoCondition(1.0, stats))
+        >>> env.rollout(3)["next", "target_return"].flatten().tolist()  # 1 - (rewards so far) / 100
+        [0.9900000095367432, 0.9800000190734863, 0.9700000286102295]
+    """
+
+    def __init__(self, target_return: float, return_stats: Mapping, in_key="reward", out_key="target_return"):
+        missing = [k for k in ("gamma", "min", "max") if k not in return_stats]
+        if missing:
+            raise KeyError(f"return_stats lacks {missing} (a checkpoint's 'return_stats' section has them).")
+        self.gamma, self.low, self.high = (float(return_stats[k]) for k in ("gamma", "min", "max"))
+        if not 0.0 < self.gamma <= 1.0 or not self.high > self.low:
+            raise ValueError(f"return_stats needs 0 < gamma <= 1 and max > min, found {dict(return_stats)}.")
+        if not 0.0 <= float(target_return) <= 1.0:
+            raise ValueError(f"target_return must lie in [0, 1] (normalised), found {target_return}.")
+        super().__init__(float(target_return), mode="reduce", in_keys=[in_key], out_keys=[out_key])
+
+    def _apply_transform(self, reward: torch.Tensor, target_return: torch.Tensor) -> torch.Tensor:
+        span = self.high - self.low
+        raw = (self.low + target_return * span - reward) / self.gamma
+        return ((raw - self.low) / span).clamp(0.0, 1.0).to(target_return.dtype)
+
+
 def make_eval_env(
     dataset: Mapping,
     planner: Any = None,
@@ -82,18 +127,28 @@ def make_eval_env(
     num_envs: int = 1,
     parallel: bool = False,
     max_episode_steps: int | None = None,
+    return_condition: str = "fixed",
+    return_stats: Mapping | None = None,
     device="cpu",
 ):
     """The evaluation environment of a checkpoint's ``dataset`` section, batched, with the planner's transforms.
 
     ``SerialEnv`` (or ``ParallelEnv``) of ``num_envs`` Gym environments, float32 observations, the goal appended
     to the state when the data was goal-augmented (``goal_key``), then ``planner.make_env_transforms()`` (none
-    when ``planner`` is ``None``, e.g. for a policy that reads ``observation`` only).
+    when ``planner`` is ``None``, e.g. for a policy that reads ``observation`` only). ``return_condition``:
+    ``"fixed"`` (the paper: the planner's ``target_return`` at every step) or ``"reduce"`` (a
+    :class:`ReturnToGoCondition` from the planner's ``target_return``, updated by the rewards received, with the
+    checkpoint's ``return_stats``; the planner reads it per call).
 
     Raises:
         ValueError: the section names no environment, or the environment's state size differs from the
-            planner's (or, without a planner, from the section's ``obs_dim``).
+            planner's (or, without a planner, from the section's ``obs_dim``), or ``return_condition`` is
+            neither, or ``"reduce"`` comes without a planner or ``return_stats``.
     """
+    if return_condition not in ("fixed", "reduce"):
+        raise ValueError(f"return_condition must be 'fixed' or 'reduce', found {return_condition!r}.")
+    if return_condition == "reduce" and (planner is None or return_stats is None):
+        raise ValueError("return_condition='reduce' needs the planner and the checkpoint's return_stats.")
     from torchrl.envs import CatTensors, Compose, DoubleToFloat, ParallelEnv, SerialEnv, TransformedEnv
 
     gym_id = _gym_id(dataset)
@@ -112,6 +167,10 @@ def make_eval_env(
         raise ValueError(
             f"Environment {gym_id!r} gives {obs_dim}-d states (goal_key={goal_key!r}), "
             f"the checkpoint's networks take {expected}-d states."
+        )
+    if return_condition == "reduce":
+        env.append_transform(
+            ReturnToGoCondition(planner.target_return, return_stats, out_key=planner.target_return_key)
         )
     if planner is not None:
         env.append_transform(planner.make_env_transforms())

@@ -31,16 +31,21 @@ def discounted_return_to_go(
         episode_start (Tensor): ``[E]`` first row of each episode.
         episode_length (Tensor): ``[E]`` length ``T`` of each episode.
         episode_terminated (Tensor): ``[E]`` bool, last step terminal.
-        gamma (float): discount in ``[0, 1)``.
+        gamma (float): discount in ``[0, 1]``; ``1`` (the undiscounted sum) only with ``truncation="ignore"``.
         truncation (str): ``"bootstrap"`` or ``"ignore"``.
 
     Returns:
         Tensor: ``[N]`` float64 returns-to-go.
     """
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1); found {gamma}.")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1]; found {gamma}.")
     if truncation not in TRUNCATION_MODES:
         raise ValueError(f"truncation must be one of {TRUNCATION_MODES}; found {truncation!r}.")
+    if gamma == 1.0 and truncation == "bootstrap":
+        raise ValueError(
+            "gamma = 1 (the undiscounted return-to-go) needs truncation='ignore': the bootstrapped tail "
+            "rbar / (1 - gamma) of a truncated episode diverges."
+        )
     reward = reward.reshape(-1).to(torch.float64)
     n = reward.shape[0]
     length = episode_length.to(torch.int64)

@@ -5,6 +5,7 @@ times: null           # the N step times t_N > ... (null: evenly spaced indices 
 sigma_max: null       # the first time of that grid (null: the student's T = 80; with eval.compare, CP only)
 guidance_scale: 1.0
 target_return: 1.0     # normalised return-to-go condition
+return_condition: fixed  # fixed: target_return at every step (the paper); reduce: updated by the rewards received
 compile: false         # torch.compile the denoiser: true (CUDA graphs on GPU, inductor on CPU) or {mode: ...}
 consistency_function: null  # diagnostic: per step 'student' or 'ode' (the teacher's guided ODE from that time)
 ode_steps: 10          # Heun levels of each 'ode' step
