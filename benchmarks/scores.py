@@ -107,10 +107,13 @@ def evaluate(
             raise ValueError(f"explicit times {times} are for one CP point with N = {len(times)}, not {cp_steps}")
         out_dir = out_dir.with_name(f"{out_dir.name}_t{'-'.join(f'{t:g}' for t in times)}")
     out = out_dir / "results.json"
-    cached = load_json(out, {}).get("results")
+    payload = load_json(out, {})
+    cached = payload.get("results")
     wanted = {("cp", n) for n in cp_steps} | {("dd", n) for n in dd_steps}
+    extra = list(getattr(args, "eval_args", []))
     if (
         cached
+        and all(o in payload.get("command", "") for o in extra)  # evaluated with the same --eval-args
         and all(r["episodes"] == episodes for r in cached)
         and {(r["method"], r["num_steps"]) for r in cached} == wanted
     ):
@@ -134,6 +137,7 @@ def evaluate(
             "eval.draw_plans=false",
             *([] if guidance_scale is None else [f"planner.guidance_scale={guidance_scale}"]),
             *([] if times is None else [f"planner.times=[{','.join(f'{t:g}' for t in times)}]"]),
+            *extra,
             *overrides,
         ],
         log,
@@ -652,6 +656,14 @@ def main(argv=None):
     )
     parser.add_argument("--distill-args", nargs="*", default=[], help="extra hydra overrides of distill.py")
     parser.add_argument(
+        "--eval-args",
+        nargs="*",
+        default=[],
+        help="extra hydra overrides of every evaluate.py call (curves, selection, table), e.g. "
+        "planner.return_condition=reduce for a teacher trained with --teacher-args data.gamma=1.0 "
+        "data.truncation=ignore (a cached evaluation is reused only when its command holds them)",
+    )
+    parser.add_argument(
         "--cp-guidance-scales",
         nargs="+",
         type=float,
@@ -773,6 +785,7 @@ def main(argv=None):
                 "teacher_args",
                 "distill_distance",
                 "distill_args",
+                "eval_args",
                 "cp_guidance_scales",
                 "curve_guidance_scale",
                 "dd_guidance_scales",

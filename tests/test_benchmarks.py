@@ -615,3 +615,27 @@ def test_scores_without_default_times_needs_a_schedule(capsys):
     with pytest.raises(SystemExit):
         scores.main(["--tasks", "pointmaze-umaze", "--no-cp-default-times", "--replot"])
     assert "--no-cp-default-times needs at least one --cp-times schedule" in capsys.readouterr().err
+
+
+def test_scores_eval_args_reach_every_evaluation_and_its_cache(tmp_path, monkeypatch):
+    """--eval-args go on every evaluate.py command; a cached result evaluated without them is evaluated again."""
+    import argparse
+
+    scores = _load("scores")
+    calls = []
+    monkeypatch.setattr(scores, "run", lambda cmd, log: calls.append(cmd))
+    out_dir = tmp_path / "eval"
+    out_dir.mkdir()
+    row = {"method": "dd", "num_steps": 20, "episodes": 5}
+
+    def cached(command):
+        (out_dir / "results.json").write_text(json.dumps({"command": command, "results": [row]}))
+
+    args = argparse.Namespace(eval_args=["planner.return_condition=reduce"], eval_envs=5, max_episode_steps=None)
+    args.threads = 1
+    cached("python examples/evaluate.py checkpoint=x")  # evaluated without the override: stale
+    assert scores.evaluate(tmp_path / "c.pt", out_dir, args, [], [20], 5, tmp_path / "log") == [row]
+    assert len(calls) == 1 and calls[0][-1] == "planner.return_condition=reduce"
+    cached("python examples/evaluate.py checkpoint=x planner.return_condition=reduce")
+    scores.evaluate(tmp_path / "c.pt", out_dir, args, [], [20], 5, tmp_path / "log")
+    assert len(calls) == 1  # the same override: the cache holds
