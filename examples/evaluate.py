@@ -91,6 +91,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             sigma_min=planner.sampler.sigma_min,
         )
         sampler_options.update(consistency_function=planner.sampler.functions, ode_steps=planner.sampler.ode_steps)
+    return_condition = str(cfg.planner.get("return_condition", "fixed"))
     num_envs = max(1, min(int(ev.num_envs), int(ev.episodes)))
     max_steps = int(ev.max_episode_steps or max_episode_steps(checkpoint["dataset"]))
     policy = TimedPolicy(planner)
@@ -103,7 +104,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             num_envs=num_envs,
             parallel=ev.parallel,
             max_episode_steps=ev.max_episode_steps,
-            return_condition=str(cfg.planner.get("return_condition", "fixed")),
+            return_condition=return_condition,
             return_stats=checkpoint.get("return_stats"),
             device=device,
         ) as env,
@@ -145,7 +146,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "num_steps": int(num_steps),
         "guidance_scale": float(cfg.planner.guidance_scale),
         "target_return": float(cfg.planner.target_return),
-        "return_condition": str(cfg.planner.get("return_condition", "fixed")),
+        "return_condition": return_condition,
         "network_calls_per_action": planner.network_calls,
         **sampler_options,
         "episodes": int(len(returns)),
