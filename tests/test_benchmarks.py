@@ -639,3 +639,37 @@ def test_scores_eval_args_reach_every_evaluation_and_its_cache(tmp_path, monkeyp
     cached("python examples/evaluate.py checkpoint=x planner.return_condition=reduce")
     scores.evaluate(tmp_path / "c.pt", out_dir, args, [], [20], 5, tmp_path / "log")
     assert len(calls) == 1  # the same override: the cache holds
+
+
+def test_denoising_error_against_closed_forms():
+    """benchmarks/denoising_error.py's per-window error: a denoiser that returns its input errs by sigma^2 n^2 on the
+    planned rows, one that returns zeros by x0^2; the history rows (written back, and masked) carry nothing."""
+    import torch
+
+    errors = _load("denoising_error").denoising_errors
+
+    class Echo(torch.nn.Module):
+        def forward(self, x, sigma, return_to_go=None, drop_mask=None):
+            return x
+
+    class Zero(Echo):
+        def forward(self, x, sigma, return_to_go=None, drop_mask=None):
+            return torch.zeros_like(x)
+
+    g = torch.Generator().manual_seed(0)
+    B, L, D, C = 5, 7, 3, 2
+    x0, noise = torch.randn(B, L, D, generator=g), torch.randn(2, B, L, D, generator=g)
+    sigmas, rtg = torch.tensor([0.5, 3.0]), torch.rand(B, 1, generator=g)
+    mask = (torch.arange(L) > C).expand(B, L).clone()
+    mask[0, -1] = False  # a padded step of window 0
+    echo = errors(Echo(), x0, mask, rtg, sigmas, noise, C)
+    for k, s in enumerate(sigmas):
+        expected = torch.stack([(s**2 * noise[k, b][mask[b]] ** 2).mean() for b in range(B)])
+        torch.testing.assert_close(echo["conditional"][k], expected)
+        torch.testing.assert_close(echo["unconditional"][k], expected)
+    zero = errors(Zero(), x0, mask, rtg, sigmas, noise, C)
+    expected = torch.stack([(x0[b][mask[b]] ** 2).mean() for b in range(B)])
+    torch.testing.assert_close(zero["conditional"], expected.expand(2, B))
+    # one level per window ([S, B]) is the same as the grid where every window has the same level
+    per_window = errors(Echo(), x0, mask, rtg, sigmas[:, None].expand(2, B), noise, C)
+    torch.testing.assert_close(per_window["conditional"], echo["conditional"])

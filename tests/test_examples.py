@@ -796,3 +796,32 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
 
     with pytest.raises(ValueError, match="'dd:x:path' is not"):
         parse_planner("dd:x:path")
+
+
+def test_denoising_error_script(teacher_checkpoint, tmp_path):
+    """benchmarks/denoising_error.py: a teacher against itself differs by exactly 0 (same windows, same noise)."""
+    out = tmp_path / "de.json"
+    script = str(ROOT / "benchmarks" / "denoising_error.py")
+    common = ["--teachers", str(teacher_checkpoint), str(teacher_checkpoint), "--windows", "8", "--batch", "3"]
+    subprocess.run(
+        [sys.executable, script, *common, "--labels", "a", "b", "--sigmas", "0.1", "2", "--out", str(out)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "seeds", "sigmas", "teachers"} <= set(result)
+    a, b = result["teachers"]["a"], result["teachers"]["b"]
+    assert result["baseline"] == "a" and "conditional_minus_baseline" not in a
+    for key in ("conditional", "unconditional"):
+        assert len(a[f"{key}_mse"]) == 2 and all(m > 0 for m in a[f"{key}_mse"])
+        assert a[f"{key}_mse"] == b[f"{key}_mse"] and b[f"{key}_minus_baseline"] == [0.0, 0.0]
+    assert b["training_minus_baseline"] == [0.0] and a["training_mse"][0] > 0
+    assert out.with_suffix(".png").is_file()
+    bad = subprocess.run(
+        [sys.executable, script, *common, "--labels", "a", "a", "--out", str(tmp_path / "bad.json")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "--labels: a name is given twice" in bad.stderr
