@@ -7,6 +7,8 @@ rows written back as in training), at each ``sigma`` of a fixed grid, for the re
 unconditional (dropped) denoiser. Every teacher sees the same windows and the same noise, so the differences against
 the first teacher are paired (their standard errors are over windows). A last column draws one ``sigma`` per window
 from the first teacher's training distribution (``ln sigma ~ N(P_mean, P_std^2)``): the unweighted training error.
+The inverse dynamics model the checkpoint carries is measured beside it: ``mean ||h(s, s') - a||^2`` (env action
+units, averaged over action dimensions) on ``--transitions`` dataset transitions, the same for every checkpoint.
 
     python benchmarks/denoising_error.py --teachers runs/a/teacher/step10000.pt runs/b/teacher/step10000.pt \\
         --labels "sigma_data 0.5" "sigma_data 1.0" --out benchmarks/results/denoising_error.json
@@ -70,6 +72,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--labels", nargs="*", default=None, help="one name per teacher (default: the path)")
     parser.add_argument("--sigmas", nargs="+", type=float, default=list(DEFAULT_SIGMAS))
     parser.add_argument("--windows", type=int, default=2048, help="windows drawn from the dataset")
+    parser.add_argument("--transitions", type=int, default=8192, help="(s, a, s') drawn for the inverse dynamics")
     parser.add_argument("--batch", type=int, default=256, help="windows per network call")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
@@ -86,10 +89,10 @@ def main(argv=None) -> dict:
         raise ValueError(f"--windows must be >= 2 and --batch >= 1, found {args.windows} and {args.batch}.")
     torch.set_num_threads(args.threads)
 
-    from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
+    from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_checkpoint, load_state
     from torchrl_cplan.data import Normalizer, load_checkpoint_dataset
 
-    require = ("model", "teacher", "normalizer", "dataset", "return_stats", "config")
+    require = ("model", "teacher", "inverse_dynamics", "normalizer", "dataset", "return_stats", "config")
     ckpts = [load_checkpoint(path, require=require) for path in args.teachers]
     first = ckpts[0]
     for path, ckpt in zip(args.teachers[1:], ckpts[1:]):
@@ -104,15 +107,19 @@ def main(argv=None) -> dict:
     C, goal_conditioned = model["history_length"], bool(loss_cfg.get("goal_conditioned", False))
     data = load_checkpoint_dataset(first["dataset"])
     generator = torch.Generator().manual_seed(args.seed)
+    normalizer = Normalizer.from_state_dict(first["normalizer"])
     windows = data.windows(
         history_length=C,
         horizon=model["horizon"],
         batch_size=args.windows,
         gamma=stats["gamma"],
         truncation=stats["truncation"],
-        normalizer=Normalizer.from_state_dict(first["normalizer"]),
+        normalizer=normalizer,
         generator=generator,
         device="cpu",
+    ).sample()
+    transitions = data.transitions(
+        batch_size=args.transitions, normalizer=normalizer, generator=generator, device="cpu"
     ).sample()
     x0, return_to_go = windows["observation"].float(), windows["return_to_go"].float()
     mask = windows.get("mask", torch.ones(x0.shape[:-1], dtype=torch.bool)).bool()
@@ -140,6 +147,11 @@ def main(argv=None) -> dict:
             parts["unconditional"].append(grid["unconditional"])
             parts["training"].append(trained["conditional"])
         errors[label] = {key: torch.cat(v, dim=-1) for key, v in parts.items()}
+        h = build_inverse_dynamics(ckpt["model"])
+        load_state(h, ckpt["inverse_dynamics"], "inverse_dynamics", path)
+        with torch.no_grad():
+            action = h.eval()(transitions["observation"].float(), transitions["next", "observation"].float())
+        errors[label]["inverse_dynamics"] = ((action - transitions["action"].float()) ** 2).mean(-1)[None]
         print(f"{label}: sigma_data {ckpt['model']['edm']['sigma_data']}, step {ckpt['training']['step']}")
 
     base = labels[0]
@@ -161,6 +173,7 @@ def main(argv=None) -> dict:
         seeds=[args.seed],
         settings={
             "windows": args.windows,
+            "transitions": args.transitions,
             "dataset": first["dataset"]["id"],
             "history_length": C,
             "horizon": model["horizon"],
@@ -176,11 +189,12 @@ def main(argv=None) -> dict:
     for label, entry in teachers.items():
         grid = "  ".join(f"{s:g}: {m:.4f}" for s, m in zip(args.sigmas, entry["conditional_mse"]))
         print(f"{label:30s} conditional MSE by sigma  {grid}")
-        line = f"training-distribution MSE {entry['training_mse'][0]:.4f} ± {entry['training_se'][0]:.4f}"
-        if label != base:
-            d, se = entry["training_minus_baseline"][0], entry["training_minus_baseline_se"][0]
-            line += f" ({d:+.4f} ± {se:.4f} against {base}, paired)"
-        print(f"{'':30s} {line}")
+        for key, name in (("training", "training-distribution MSE"), ("inverse_dynamics", "inverse dynamics MSE")):
+            line = f"{name} {entry[f'{key}_mse'][0]:.4f} ± {entry[f'{key}_se'][0]:.4f}"
+            if label != base:
+                d, se = entry[f"{key}_minus_baseline"][0], entry[f"{key}_minus_baseline_se"][0]
+                line += f" ({d:+.4f} ± {se:.4f} against {base}, paired)"
+            print(f"{'':30s} {line}")
     return result
 
 

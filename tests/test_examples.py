@@ -803,6 +803,7 @@ def test_denoising_error_script(teacher_checkpoint, tmp_path):
     out = tmp_path / "de.json"
     script = str(ROOT / "benchmarks" / "denoising_error.py")
     common = ["--teachers", str(teacher_checkpoint), str(teacher_checkpoint), "--windows", "8", "--batch", "3"]
+    common += ["--transitions", "16"]
     subprocess.run(
         [sys.executable, script, *common, "--labels", "a", "b", "--sigmas", "0.1", "2", "--out", str(out)],
         check=True,
@@ -816,7 +817,8 @@ def test_denoising_error_script(teacher_checkpoint, tmp_path):
     for key in ("conditional", "unconditional"):
         assert len(a[f"{key}_mse"]) == 2 and all(m > 0 for m in a[f"{key}_mse"])
         assert a[f"{key}_mse"] == b[f"{key}_mse"] and b[f"{key}_minus_baseline"] == [0.0, 0.0]
-    assert b["training_minus_baseline"] == [0.0] and a["training_mse"][0] > 0
+    for key in ("training", "inverse_dynamics"):
+        assert b[f"{key}_minus_baseline"] == [0.0] and a[f"{key}_mse"][0] > 0
     assert out.with_suffix(".png").is_file()
     bad = subprocess.run(
         [sys.executable, script, *common, "--labels", "a", "a", "--out", str(tmp_path / "bad.json")],
