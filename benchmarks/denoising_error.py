@@ -91,6 +91,7 @@ def main(argv=None) -> dict:
 
     from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_checkpoint, load_state
     from torchrl_cplan.data import Normalizer, load_checkpoint_dataset
+    from torchrl_cplan.objectives._inputs import planned_rows
 
     require = ("model", "teacher", "inverse_dynamics", "normalizer", "dataset", "return_stats", "config")
     ckpts = [load_checkpoint(path, require=require) for path in args.teachers]
@@ -122,9 +123,7 @@ def main(argv=None) -> dict:
         batch_size=args.transitions, normalizer=normalizer, generator=generator, device="cpu"
     ).sample()
     x0, return_to_go = windows["observation"].float(), windows["return_to_go"].float()
-    mask = windows.get("mask", torch.ones(x0.shape[:-1], dtype=torch.bool)).bool()
-    rows = torch.arange(x0.shape[-2])
-    mask = mask & (rows > C) & ((rows < x0.shape[-2] - 1) if goal_conditioned else True)
+    mask = windows["mask"].bool() & planned_rows(x0.shape[-2], C, goal_conditioned)
     sigmas = torch.tensor(args.sigmas)
     noise = torch.randn(len(sigmas), *x0.shape, generator=generator)
     p_mean, p_std = float(loss_cfg.get("P_mean", -1.2)), float(loss_cfg.get("P_std", 1.2))

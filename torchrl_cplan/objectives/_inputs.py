@@ -40,11 +40,17 @@ def read_windows(loss, tensordict: TensorDictBase, obs_dim: int | None):
         mask = torch.ones(x0.shape[:-1], dtype=torch.bool, device=x0.device)
     elif mask.shape != x0.shape[:-1]:
         raise ValueError(f"{keys.mask!r} must have shape {list(x0.shape[:-1])}, found {list(mask.shape)}.")
-    rows = torch.arange(length, device=x0.device)
-    planned = rows > loss.history_length
-    if loss.goal_conditioned:
-        planned = planned & (rows < length - 1)
+    planned = planned_rows(length, loss.history_length, loss.goal_conditioned, device=x0.device)
     return x0, return_to_go.to(x0.dtype), mask.bool() & planned
+
+
+def planned_rows(length: int, history_length: int, goal_conditioned: bool, device=None) -> torch.Tensor:
+    """``[L]`` bool: the rows a sequence loss is taken over, ``C+1..`` (and not the last row, with a goal)."""
+    rows = torch.arange(length, device=device)
+    planned = rows > history_length
+    if goal_conditioned:
+        planned = planned & (rows < length - 1)
+    return planned
 
 
 def write_known(x: torch.Tensor, x0: torch.Tensor, history_length: int, goal_conditioned: bool) -> torch.Tensor:
