@@ -660,8 +660,8 @@ def main(argv=None):
         nargs="*",
         default=[],
         help="extra hydra overrides of every evaluate.py call (curves, selection, table), e.g. "
-        "planner.return_condition=reduce for a teacher trained with --teacher-args data.gamma=1.0 "
-        "data.truncation=ignore (a cached evaluation is reused only when its command holds them)",
+        "planner.return_condition=reduce for a teacher trained with --teacher-args replay_buffer.gamma=1.0 "
+        "replay_buffer.truncation=ignore (a cached evaluation is reused only when its command holds them)",
     )
     parser.add_argument(
         "--cp-guidance-scales",
