@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
     torch.manual_seed(args.seed)
 
     from torchrl_cplan.checkpoint import build_student, build_teacher, load_checkpoint, load_state
-    from torchrl_cplan.data import Normalizer, load_checkpoint_dataset
+    from torchrl_cplan.data import load_checkpoint_dataset
     from torchrl_cplan.modules import ConsistencyPrecond, karras_sigmas
 
     ckpt = load_checkpoint(args.teacher, require=("model", "teacher", "normalizer", "dataset", "return_stats"))
@@ -89,20 +89,9 @@ def main(argv=None) -> dict:
     teacher = build_teacher(model)
     load_state(teacher, ckpt["teacher"], "teacher", args.teacher)
     teacher.eval()
-    normalizer = Normalizer.from_state_dict(ckpt["normalizer"])
-    ds, stats = ckpt["dataset"], ckpt["return_stats"]
-    data = load_checkpoint_dataset(ds)
+    data = load_checkpoint_dataset(ckpt["dataset"])
     generator = torch.Generator().manual_seed(args.seed)
-    windows = data.windows(
-        history_length=model["history_length"],
-        horizon=model["horizon"],
-        batch_size=args.batch,
-        gamma=stats["gamma"],
-        truncation=stats["truncation"],
-        normalizer=normalizer,
-        generator=generator,
-        device="cpu",
-    )
+    windows = data.checkpoint_windows(ckpt, batch_size=args.batch, generator=generator, device="cpu")
     C = model["history_length"]
     known = windows.sample()["observation"][:, : C + 1]
     batch, length, dim = known.shape[0], C + model["horizon"], known.shape[-1]

@@ -104,21 +104,12 @@ def main(argv=None) -> dict:
             if ckpt["model"][key] != first["model"][key]:
                 raise ValueError(f"{path}: model {key!r} {ckpt['model'][key]} differs from {first['model'][key]}.")
 
-    model, stats, loss_cfg = first["model"], first["return_stats"], first["config"]["loss"]
+    model, loss_cfg = first["model"], first["config"]["loss"]
     C, goal_conditioned = model["history_length"], bool(loss_cfg.get("goal_conditioned", False))
     data = load_checkpoint_dataset(first["dataset"])
     generator = torch.Generator().manual_seed(args.seed)
     normalizer = Normalizer.from_state_dict(first["normalizer"])
-    windows = data.windows(
-        history_length=C,
-        horizon=model["horizon"],
-        batch_size=args.windows,
-        gamma=stats["gamma"],
-        truncation=stats["truncation"],
-        normalizer=normalizer,
-        generator=generator,
-        device="cpu",
-    ).sample()
+    windows = data.checkpoint_windows(first, batch_size=args.windows, generator=generator, device="cpu").sample()
     transitions = data.transitions(
         batch_size=args.transitions, normalizer=normalizer, generator=generator, device="cpu"
     ).sample()

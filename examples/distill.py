@@ -26,7 +26,6 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl.objectives import SoftUpdate
 
 from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
-from torchrl_cplan.data import Normalizer
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
 from torchrl_cplan.training import ExponentialMovingAverage, autocast, optimizer_step, restore_rng_state
@@ -56,19 +55,9 @@ def train(cfg: DictConfig) -> str:
     if goal_conditioned is None:
         goal_conditioned = bool(teacher_cfg.get("loss", {}).get("goal_conditioned", False))
 
-    normalizer = Normalizer.from_state_dict(source["normalizer"])
-    stats = source["return_stats"]
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
-    windows = data.windows(
-        history_length=model["history_length"],
-        horizon=model["horizon"],
-        batch_size=utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx),
-        gamma=stats["gamma"],
-        truncation=stats["truncation"],
-        normalizer=normalizer,
-        generator=generator,
-        device=ctx.device,
-    )
+    batch_size = utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx)
+    windows = data.checkpoint_windows(source, batch_size=batch_size, generator=generator, device=ctx.device)
 
     teacher = build_teacher(model)
     load_state(teacher, source["teacher"], "teacher", cfg.teacher_checkpoint)

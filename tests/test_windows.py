@@ -178,6 +178,35 @@ class TestWindows:
         with pytest.raises(ValueError, match="size 5"):
             make_window_buffer(data, normalizer=Normalizer.identity(5))
 
+    def test_checkpoint_windows_are_the_teachers(self, dataset):
+        """The checkpoint's C, H, return-to-go and normalizer, not the defaults."""
+        data, _ = dataset
+        norm = data.fit_normalizer("minmax")
+        ckpt = {
+            "model": {"history_length": C, "horizon": H},
+            "return_stats": {"gamma": 1.0, "truncation": "ignore"},
+            "normalizer": norm.state_dict(),
+        }
+        got = data.checkpoint_windows(ckpt, batch_size=16, generator=torch.Generator().manual_seed(3)).sample()
+        want = make_window_buffer(
+            data,
+            history_length=C,
+            horizon=H,
+            batch_size=16,
+            gamma=1.0,
+            truncation="ignore",
+            normalizer=norm,
+            generator=torch.Generator().manual_seed(3),
+        ).sample()
+        assert got["observation"].shape == (16, C + H, 3)
+        assert (got == want).all()
+        default = make_window_buffer(
+            data, history_length=C, horizon=H, batch_size=16, generator=torch.Generator().manual_seed(3)
+        ).sample()
+        assert not torch.allclose(got["return_to_go"], default["return_to_go"])
+        with pytest.raises(KeyError, match="normalizer"):
+            data.checkpoint_windows({k: v for k, v in ckpt.items() if k != "normalizer"}, batch_size=4)
+
     def test_dict_observation_current_keys(self, maze):
         rb = make_window_buffer(
             maze,

@@ -30,6 +30,7 @@ Episode table (``E`` episodes): ``episode`` (id), ``start`` (first step row), ``
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -124,6 +125,23 @@ class OfflineDataset:
         from torchrl_cplan.data.windows import make_window_buffer
 
         return make_window_buffer(self, **kwargs)
+
+    def checkpoint_windows(self, checkpoint: Mapping, **kwargs: Any):
+        """The windows a checkpoint's networks were trained on: its ``C`` and ``H`` (``model``), its return-to-go
+        (``return_stats``' ``gamma`` and ``truncation``) and its ``normalizer``; ``kwargs`` (``batch_size``,
+        ``generator``, ``device``, ...) go to :meth:`windows`."""
+        missing = [k for k in ("model", "return_stats", "normalizer") if k not in checkpoint]
+        if missing:
+            raise KeyError(f"The checkpoint lacks {missing}: a teacher's or a student's checkpoint has them.")
+        model, stats = checkpoint["model"], checkpoint["return_stats"]
+        return self.windows(
+            history_length=model["history_length"],
+            horizon=model["horizon"],
+            gamma=stats["gamma"],
+            truncation=stats["truncation"],
+            normalizer=Normalizer.from_state_dict(checkpoint["normalizer"]),
+            **kwargs,
+        )
 
     def transitions(self, **kwargs: Any):
         """A replay buffer of ``(s, a, s')``; see :func:`torchrl_cplan.data.windows.make_transition_buffer`."""
