@@ -13,8 +13,10 @@ depend on), and steps it once with three actions:
 
 With ``--rollout-steps T`` each planner also acts in closed loop from the environment's reset (``--rollout-envs``
 episodes, evaluation seed ``--rollout-seed``), and the same error is taken on the states it visits itself, step by
-step until its first ``done``: ``rollout_plan_nmse`` and the forward velocity planned and reached at every step
-(the plot beside the JSON file draws them).
+step until its first ``done``: ``rollout_plan_nmse``, the forward velocity planned and reached, and the pitch
+reached (``qpos[2]``, the torso's angle: past 90 degrees a cheetah lies on its back) at every step (the plot beside
+the JSON file draws them). ``--return-condition reduce`` updates the planners' condition by the rewards received
+there (for a teacher trained on the undiscounted return-to-go), as ``examples/evaluate.py planner.return_condition``.
 
 Errors are mean squared, in normalised state units (the models' space), next to the dataset's own one-step change
 ``||s_{C+1} - s_C||^2`` as the scale to read them against; and the forward velocity (``qvel[0]``) that each plan
@@ -92,6 +94,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--rollout-steps", type=int, default=0, help="closed-loop steps from reset (0: none)")
     parser.add_argument("--rollout-envs", type=int, default=4)
     parser.add_argument("--rollout-seed", type=int, default=1000, help="the evaluation seed of the rollouts")
+    parser.add_argument(
+        "--return-condition",
+        choices=("fixed", "reduce"),
+        default="fixed",
+        help="the closed loop's return condition (reduce: updated by the rewards, for a gamma = 1 teacher)",
+    )
     parser.add_argument("--out", required=True, help="results JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -175,7 +183,8 @@ def main(argv=None) -> dict:
             "reached_forward_velocity": float(reached[:, vel].mean()),
         }
         if args.rollout_steps:
-            entry.update(closed_loop(planner, ds, args, normalizer, vel))
+            stats = load_checkpoint(path, require=("return_stats",))["return_stats"]
+            entry.update(closed_loop(planner, ds, args, normalizer, vel, stats))
         result["planners"].append(entry)
         print(
             f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
@@ -195,12 +204,17 @@ def main(argv=None) -> dict:
     return result
 
 
-def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
-    """The planner acting from reset: per-step error of the reached next state against the planned one, and the
-    forward velocity planned and reached (means over the episodes still in their first episode)."""
+PITCH = 1  # the observation's qpos[2] (rooty): hopper's, walker's and halfcheetah's torso angle
+
+
+def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats: dict) -> dict:
+    """The planner acting from reset: per-step error of the reached next state against the planned one, the
+    forward velocity planned and reached and the pitch reached (means over the episodes still in their first
+    episode), and each episode's largest pitch."""
     from torchrl_cplan.envs import eval_env, first_episode_mask
 
-    with eval_env(dataset, planner, num_envs=args.rollout_envs) as env, torch.no_grad():
+    condition = {"return_condition": args.return_condition, "return_stats": return_stats}
+    with eval_env(dataset, planner, num_envs=args.rollout_envs, **condition) as env, torch.no_grad():
         env.set_seed(args.rollout_seed)
         rollout = env.rollout(args.rollout_steps, planner, break_when_any_done=False)
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
@@ -215,24 +229,29 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int) -> dict:
         "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
         "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
         "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
+        "rollout_reached_pitch": ((reached[..., PITCH] * alive).sum(0) / count).tolist(),
+        "rollout_max_abs_pitch": (reached[..., PITCH].abs() * alive).amax(-1).tolist(),
+        "rollout_return_condition": args.return_condition,
         "rollout_alive": alive.sum(0).tolist(),
     }
 
 
 def plot(result: dict, path: Path) -> None:
-    """Closed loop, per step: forward velocity planned (dashed) and reached (solid), and the reached-vs-planned
-    error."""
+    """Closed loop, per step: forward velocity planned (dashed) and reached (solid), the reached-vs-planned error,
+    and the pitch reached."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_v, ax_e) = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, (ax_v, ax_e, ax_p) = plt.subplots(1, 3, figsize=(16, 3.8))
     for k, entry in enumerate(result["planners"]):
         label, color = f"{entry['planner'].upper()} N={entry['steps']}", f"C{k}"
         ax_v.plot(entry["rollout_planned_forward_velocity"], ls="--", color=color, label=f"{label} planned")
         ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
         ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)
+        if "rollout_reached_pitch" in entry:  # files written before the pitch was recorded lack it
+            ax_p.plot(np.degrees(entry["rollout_reached_pitch"]), color=color, label=label)
     ax_v.axhline(result["data_forward_velocity"], color="gray", ls=":", label="dataset mean")
     ax_e.axhline(result["one_step_change_nmse"], color="gray", ls=":", label="dataset one-step change")
     ax_e.axhline(result["inverse_dynamics_nmse"], color="gray", ls="-.", label="inverse dynamics, true next state")
@@ -241,6 +260,11 @@ def plot(result: dict, path: Path) -> None:
     ax_e.set_xlabel("environment step")
     ax_e.set_ylabel("MSE reached vs planned next state")
     ax_e.set_yscale("log")
+    for sign in (-1, 1):
+        ax_p.axhline(90 * sign, color="gray", ls=":")
+    ax_p.set_xlabel("environment step")
+    ax_p.set_ylabel("pitch reached (degrees; past 90: on its back)")
+    ax_p.legend(fontsize=7)
     ax_v.legend(fontsize=7)
     ax_e.legend(fontsize=7)
     fig.suptitle(f"{result['task']}: closed loop from reset, {result['planners'][0]['rollout_envs']} episodes")

@@ -749,6 +749,8 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
             "3",
             "--rollout-envs",
             "2",
+            "--return-condition",
+            "reduce",
             "--out",
             str(out),
         ],
@@ -774,6 +776,8 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
         assert e["plan_nmse"] > 0 and e["rollout_plan_nmse"] > 0
         assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
         assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
+        assert e["rollout_return_condition"] == "reduce" and len(e["rollout_max_abs_pitch"]) == 2
+        assert max(map(abs, e["rollout_reached_pitch"])) <= max(e["rollout_max_abs_pitch"]) + 1e-6
     assert out.with_suffix(".png").is_file()
     bad = subprocess.run(
         [
