@@ -13,8 +13,8 @@ depend on), and steps it once with three actions:
 
 With ``--rollout-steps T`` each planner also acts in closed loop from the environment's reset (``--rollout-envs``
 episodes, evaluation seed ``--rollout-seed``), and the same error is taken on the states it visits itself, step by
-step until its first ``done``: ``rollout_plan_nmse``, the forward velocity planned and reached, and the pitch
-reached (``qpos[2]``, the torso's angle: past 90 degrees a cheetah lies on its back) at every step (the plot beside
+step until its first ``done``: ``rollout_plan_nmse``, the forward velocity and the pitch planned and reached
+(``qpos[2]``, the torso's angle: past 90 degrees a cheetah lies on its back) at every step (the plot beside
 the JSON file draws them). ``--return-condition reduce`` updates the planners' condition by the rewards received
 there (for a teacher trained on the undiscounted return-to-go), as ``examples/evaluate.py planner.return_condition``.
 
@@ -209,7 +209,7 @@ PITCH = 1  # the observation's qpos[2] (rooty): hopper's, walker's and halfcheet
 
 def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats: dict) -> dict:
     """The planner acting from reset: per-step error of the reached next state against the planned one, the
-    forward velocity planned and reached and the pitch reached (means over the episodes still in their first
+    forward velocity and the pitch planned and reached (means over the episodes still in their first
     episode), and each episode's largest pitch."""
     from torchrl_cplan.envs import eval_env, first_episode_mask
 
@@ -229,6 +229,7 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats
         "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
         "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
         "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
+        "rollout_planned_pitch": ((planned[..., PITCH] * alive).sum(0) / count).tolist(),
         "rollout_reached_pitch": ((reached[..., PITCH] * alive).sum(0) / count).tolist(),
         "rollout_max_abs_pitch": (reached[..., PITCH].abs() * alive).amax(-1).tolist(),
         "rollout_return_condition": args.return_condition,
@@ -251,7 +252,8 @@ def plot(result: dict, path: Path) -> None:
         ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
         ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)
         if "rollout_reached_pitch" in entry:  # files written before the pitch was recorded lack it
-            ax_p.plot(np.degrees(entry["rollout_reached_pitch"]), color=color, label=label)
+            ax_p.plot(np.degrees(entry["rollout_planned_pitch"]), ls="--", color=color, label=f"{label} planned")
+            ax_p.plot(np.degrees(entry["rollout_reached_pitch"]), color=color, label=f"{label} reached")
     ax_v.axhline(result["data_forward_velocity"], color="gray", ls=":", label="dataset mean")
     ax_e.axhline(result["one_step_change_nmse"], color="gray", ls=":", label="dataset one-step change")
     ax_e.axhline(result["inverse_dynamics_nmse"], color="gray", ls="-.", label="inverse dynamics, true next state")
@@ -263,7 +265,7 @@ def plot(result: dict, path: Path) -> None:
     for sign in (-1, 1):
         ax_p.axhline(90 * sign, color="gray", ls=":")
     ax_p.set_xlabel("environment step")
-    ax_p.set_ylabel("pitch reached (degrees; past 90: on its back)")
+    ax_p.set_ylabel("pitch (degrees; past 90: on its back)")
     ax_p.legend(fontsize=7)
     ax_v.legend(fontsize=7)
     ax_e.legend(fontsize=7)
