@@ -673,3 +673,51 @@ def test_denoising_error_against_closed_forms():
     # one level per window ([S, B]) is the same as the grid where every window has the same level
     per_window = errors(Echo(), x0, mask, rtg, sigmas[:, None].expand(2, B), noise, C)
     torch.testing.assert_close(per_window["conditional"], echo["conditional"])
+
+
+def test_data_flips_against_hand_counts(tmp_path, monkeypatch):
+    """benchmarks/data_flips.py: flipped episodes, first flip steps, steps past the threshold and returns, counted by
+    hand on a padded batch; and the script on a synthetic dataset (no parts: the whole only), every field written."""
+    import math
+
+    import torch
+
+    flips = _load("data_flips").flips
+    nan = math.nan
+    pitch = torch.tensor(
+        [
+            [0.0, 0.5, 2.0, 2.0, -3.0],  # past 90 degrees (1.571 rad) from step 2: 3 steps
+            [0.0, -1.0, 1.0, nan, nan],  # upright, 3 steps long
+            [-1.6, 0.0, 0.0, 0.0, 0.0],  # past at step 0 only
+            [0.1, 0.1, nan, nan, nan],  # upright
+        ],
+        dtype=torch.float64,
+    )
+    returns, lengths = torch.tensor([1.0, 10.0, 3.0, 20.0]), torch.tensor([5, 3, 5, 2])
+    got = flips(pitch, returns, lengths, 90.0)
+    assert (got["episodes"], got["flipped_episodes"], got["flipped_share"]) == (4, 2, 0.5)
+    assert got["first_flip_step_median"] == 0.0  # median of [2, 0]: torch takes the lower of two
+    assert got["steps_flipped_share"] == pytest.approx(4 / 15)
+    assert got["return_flipped_mean"] == pytest.approx(2.0) and got["return_upright_mean"] == pytest.approx(15.0)
+    assert got["return_flipped_se"] == pytest.approx(math.sqrt(2.0) / math.sqrt(2))  # std 1.414 of [1, 3]
+    assert flips(pitch, returns, lengths, 200.0)["flipped_episodes"] == 0
+
+    from torchrl_cplan.data._synthetic import write_synthetic_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("TORCHRL_CPLAN_CACHE", str(tmp_path / "cache"))
+    write_synthetic_minari("test/flip-v0", [30, 20], obs_dim=3)
+    out = tmp_path / "flips.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "data_flips.py"), "--datasets", "test/flip-v0", "--steps", "0", "25"]
+        + ["--out", str(out)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    result = json.loads(out.read_text())
+    assert {"command", "date", "machine", "versions", "datasets"} <= set(result)
+    (d,) = result["datasets"]
+    assert d["all"]["episodes"] == 2 and d["parts"] == {}
+    assert [(p["step"], p["states"]) for p in d["pitch_by_step"]] == [(0, 2), (25, 1)]
