@@ -100,6 +100,9 @@ def main(argv=None) -> dict:
         default="fixed",
         help="the closed loop's return condition (reduce: updated by the rewards, for a gamma = 1 teacher)",
     )
+    parser.add_argument(
+        "--guidance-scale", type=float, default=None, help="every planner's w (default: each checkpoint's)"
+    )
     parser.add_argument("--out", required=True, help="results JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -121,8 +124,9 @@ def main(argv=None) -> dict:
         other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
+    w = {} if args.guidance_scale is None else {"guidance_scale": args.guidance_scale}
     planners = [
-        TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed)
+        TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed, **w)
         for method, steps, path in specs
     ]
     # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)
@@ -177,6 +181,7 @@ def main(argv=None) -> dict:
             "planner": method,
             "steps": steps,
             "checkpoint": path,
+            "guidance_scale": float(planner.guidance_scale),
             "plan_nmse": nmse(reached, planned_next),
             "plan_vs_data_nmse": nmse(planned_next, true_next),
             "planned_forward_velocity": float(planned_next[:, vel].mean()),

@@ -751,6 +751,8 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
             "2",
             "--return-condition",
             "reduce",
+            "--guidance-scale",
+            "2",
             "--out",
             str(out),
         ],
@@ -777,6 +779,7 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
         assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
         assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
         assert e["rollout_return_condition"] == "reduce" and len(e["rollout_max_abs_pitch"]) == 2
+        assert e["guidance_scale"] == 2.0
         assert max(map(abs, e["rollout_reached_pitch"])) <= max(e["rollout_max_abs_pitch"]) + 1e-6
     assert out.with_suffix(".png").is_file()
     bad = subprocess.run(
