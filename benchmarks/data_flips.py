@@ -83,10 +83,8 @@ def analyse(dataset_id: str, threshold: float, steps: list[int]) -> dict:
     }
     for k in steps:
         at = torch.rad2deg(pitch[:, k][inside[:, k]]) if k < T else torch.empty(0)
-        mean, _ = mean_se(at)
-        result["pitch_by_step"].append(
-            {"step": k, "states": int(at.numel()), "mean": mean, "std": float(at.std()) if at.numel() > 1 else None}
-        )
+        mean, std = (float(at.mean()) if at.numel() else None), (float(at.std()) if at.numel() > 1 else None)
+        result["pitch_by_step"].append({"step": k, "states": int(at.numel()), "mean": mean, "std": std})
     return result
 
 

@@ -114,20 +114,23 @@ def main(argv=None) -> dict:
     from torchrl_cplan.data import load_checkpoint_dataset
     from torchrl_cplan.modules import TrajectoryPlanner
 
-    ds = load_checkpoint(specs[0][2], require=("dataset",))["dataset"]
+    # each file read once: its sections checked here (errors name the file), the planner built from the dictionary
+    sections = ("dataset", "return_stats", "model", "normalizer", "inverse_dynamics")
+    ckpts = [load_checkpoint(path, require=(*sections, "student" if m == "cp" else "teacher")) for m, _, path in specs]
+    ds = ckpts[0]["dataset"]
     if ds.get("goal_key"):
         raise ValueError(
             f"{specs[0][2]}: its states are goal-augmented ({ds['id']}, goal_key={ds['goal_key']!r}); "
             "this check handles Gymnasium v5's MuJoCo locomotion observations only."
         )
-    for _, _, path in specs[1:]:
-        other = load_checkpoint(path, require=("dataset",))["dataset"]["id"]
+    for (_, _, path), ckpt in zip(specs[1:], ckpts[1:]):
+        other = ckpt["dataset"]["id"]
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
     w = {} if args.guidance_scale is None else {"guidance_scale": args.guidance_scale}
     planners = [
-        TrajectoryPlanner.from_checkpoint(path, method, num_steps=steps, return_plan=True, seed=args.seed, **w)
-        for method, steps, path in specs
+        TrajectoryPlanner.from_checkpoint(ckpt, method, num_steps=steps, return_plan=True, seed=args.seed, **w)
+        for (method, steps, _), ckpt in zip(specs, ckpts)
     ]
     # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)
     idm, normalizer, C = planners[0].inverse_dynamics, planners[0].normalizer, planners[0].history_length
@@ -171,7 +174,7 @@ def main(argv=None) -> dict:
         f"{result['data_action_nmse']:.5f}, inverse dynamics on the true next state "
         f"{result['inverse_dynamics_nmse']:.4f}; dataset forward velocity {result['data_forward_velocity']:.2f}"
     )
-    for (method, steps, path), planner in zip(specs, planners):
+    for (method, steps, path), planner, ckpt in zip(specs, planners, ckpts):
         td = TensorDict({"observation_history": history, "step_count": torch.full((args.batch, 1), C)}, [args.batch])
         with torch.no_grad():
             td = planner(td)
@@ -188,8 +191,7 @@ def main(argv=None) -> dict:
             "reached_forward_velocity": float(reached[:, vel].mean()),
         }
         if args.rollout_steps:
-            stats = load_checkpoint(path, require=("return_stats",))["return_stats"]
-            entry.update(closed_loop(planner, ds, args, normalizer, vel, stats))
+            entry.update(closed_loop(planner, ds, args, normalizer, vel, ckpt["return_stats"]))
         result["planners"].append(entry)
         print(
             f"  {method} N={steps}: reached vs planned {entry['plan_nmse']:.4f}, planned vs dataset "
