@@ -246,7 +246,7 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats
 
 def plot(result: dict, path: Path) -> None:
     """Closed loop, per step: forward velocity planned (dashed) and reached (solid), the reached-vs-planned error,
-    and the pitch reached."""
+    and the pitch planned (dashed) and reached (solid)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,7 +261,7 @@ def plot(result: dict, path: Path) -> None:
         ax_v.plot(entry["rollout_planned_forward_velocity"], ls="--", color=color, label=f"{label} planned")
         ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
         ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)
-        if "rollout_reached_pitch" in entry:  # files written before the pitch was recorded lack it
+        if "rollout_planned_pitch" in entry:  # files written before the pitch was recorded lack it
             ax_p.plot(np.degrees(entry["rollout_planned_pitch"]), ls="--", color=color, label=f"{label} planned")
             ax_p.plot(np.degrees(entry["rollout_reached_pitch"]), color=color, label=f"{label} reached")
     ax_v.axhline(result["data_forward_velocity"], color="gray", ls=":", label="dataset mean")
