@@ -17,6 +17,9 @@ step until its first ``done``: ``rollout_plan_nmse``, the forward velocity and t
 (``qpos[2]``, the torso's angle: past 90 degrees a cheetah lies on its back) at every step (the plot beside
 the JSON file draws them). ``--return-condition reduce`` updates the planners' condition by the rewards received
 there (for a teacher trained on the undiscounted return-to-go), as ``examples/evaluate.py planner.return_condition``.
+``--rollout-from data`` starts the closed loop at step ``--data-start-step`` of the data's best episodes instead
+(their state and observed history; the condition reduced by their rewards so far), and records the return the
+planner collects beside the data's over the same steps: can the planner keep a gait going that it did not start?
 
 Errors are mean squared, in normalised state units (the models' space), next to the dataset's own one-step change
 ``||s_{C+1} - s_C||^2`` as the scale to read them against; and the forward velocity (``qvel[0]``) that each plan
@@ -75,14 +78,22 @@ class Simulator:
                 f"nv={self.nv}; this check handles Gymnasium v5's default MuJoCo observations only."
             )
 
-    def step_from(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+    def step_from(self, obs: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """The next observation, the reward and ``terminated`` of one step from the state ``obs`` describes."""
         qpos = np.concatenate([[0.0], obs[: self.nq - 1]])
         self.env.unwrapped.set_state(qpos, obs[self.nq - 1 :])
-        return self.env.step(action)[0]
+        next_obs, reward, terminated, *_ = self.env.step(action)
+        return next_obs, float(reward), bool(terminated)
 
-    def step_batch(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def step_batch(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``[B, D]`` states and ``[B, A]`` actions -> next states ``[B, D]``, rewards ``[B]``, terminated ``[B]``."""
         out = [self.step_from(o.double().numpy(), a.double().numpy()) for o, a in zip(obs, actions)]
-        return torch.as_tensor(np.stack(out), dtype=torch.float32)
+        next_obs, reward, terminated = zip(*out)
+        return (
+            torch.as_tensor(np.stack(next_obs), dtype=torch.float32),
+            torch.tensor(reward),
+            torch.tensor(terminated),
+        )
 
 
 def main(argv=None) -> dict:
@@ -91,7 +102,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--rollout-steps", type=int, default=0, help="closed-loop steps from reset (0: none)")
+    parser.add_argument("--rollout-steps", type=int, default=0, help="closed-loop steps (0: none)")
+    parser.add_argument(
+        "--rollout-from",
+        choices=("reset", "data"),
+        default="reset",
+        help="where the closed loop starts: the environment's reset, or step --data-start-step of the data's "
+        "--rollout-envs best episodes (each planner then drives on from the data's own state and history)",
+    )
+    parser.add_argument(
+        "--data-start-step", type=int, default=100, help="the episode step --rollout-from data starts at"
+    )
     parser.add_argument("--rollout-envs", type=int, default=4)
     parser.add_argument("--rollout-seed", type=int, default=1000, help="the evaluation seed of the rollouts")
     parser.add_argument(
@@ -151,8 +172,8 @@ def main(argv=None) -> dict:
     low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
     with torch.no_grad():
         idm_action = idm(normalizer.normalize(current), normalizer.normalize(true_next)).clamp(low, high)
-    reached_data = sim.step_batch(current, action)
-    reached_idm = sim.step_batch(current, idm_action)
+    reached_data = sim.step_batch(current, action)[0]
+    reached_idm = sim.step_batch(current, idm_action)[0]
     vel = sim.nq - 1  # qvel[0], the forward velocity
     result = header(
         "cpu",
@@ -179,7 +200,7 @@ def main(argv=None) -> dict:
         with torch.no_grad():
             td = planner(td)
         planned_next = td["plan"][:, 1]
-        reached = sim.step_batch(current, td["action"].clamp(low, high))
+        reached = sim.step_batch(current, td["action"].clamp(low, high))[0]
         entry = {
             "planner": method,
             "steps": steps,
@@ -190,7 +211,9 @@ def main(argv=None) -> dict:
             "planned_forward_velocity": float(planned_next[:, vel].mean()),
             "reached_forward_velocity": float(reached[:, vel].mean()),
         }
-        if args.rollout_steps:
+        if args.rollout_steps and args.rollout_from == "data":
+            entry.update(closed_loop_from_data(planner, data, sim, args, normalizer, vel, ckpt["return_stats"]))
+        elif args.rollout_steps:
             entry.update(closed_loop(planner, ds, args, normalizer, vel, ckpt["return_stats"]))
         result["planners"].append(entry)
         print(
@@ -244,6 +267,83 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats
     }
 
 
+def closed_loop_from_data(planner, data, sim: Simulator, args, normalizer, vel: int, return_stats: dict) -> dict:
+    """The planner driving on from the data's own states: each of the ``--rollout-envs`` highest-return episodes
+    long enough is entered at step ``K = --data-start-step`` with its ``C`` observed predecessors, and the planner
+    acts from there for ``--rollout-steps`` steps (the simulator put in each state it reaches). The return
+    condition at ``K`` is the planner's target, reduced (``--return-condition reduce``) by the data's own rewards
+    before ``K``, as if the planner had earned them. Besides the per-step curves of :func:`closed_loop`: the
+    return the planner collects over those steps against the data's over the same steps of the same episodes."""
+    from tensordict import TensorDict
+
+    from torchrl_cplan.envs import reduced_return_condition
+
+    C, K, T, E = planner.history_length, args.data_start_step, args.rollout_steps, args.rollout_envs
+    if K < C:
+        raise ValueError(f"--data-start-step {K} is before the planner's history of C = {C} states is observed.")
+    episodes, reward = data.episodes, data.steps["next", "reward"].reshape(-1).double()
+    starts, lengths = episodes["start"].tolist(), episodes["length"].tolist()
+    returns = torch.tensor([float(reward[s : s + n].sum()) for s, n in zip(starts, lengths)])
+    returns[torch.as_tensor(lengths) < K + T] = -float("inf")
+    if int(torch.isfinite(returns).sum()) < E:
+        raise ValueError(f"--rollout-envs {E}: fewer episodes than that last {K + T} steps (data-start-step + steps).")
+    chosen = returns.argsort(descending=True)[:E]
+    first = torch.tensor([starts[i] + K for i in chosen.tolist()])  # the rows of step K
+    obs = data.steps["observation"]
+    history = torch.stack([obs[first - C + k] for k in range(C + 1)], dim=1)  # [E, C + 1, D]
+    gamma, low, high = (float(return_stats[k]) for k in ("gamma", "min", "max"))
+    condition = torch.full((E,), float(planner.target_return))
+    if args.return_condition == "reduce":
+        for k in range(K):
+            condition = reduced_return_condition(condition, reward[first - K + k].float(), gamma, low, high)
+    low_a, high_a = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
+    planned, reached, rewards = [], [], []
+    alive = torch.ones(T, E, dtype=torch.bool)
+    ended = torch.zeros(E, dtype=torch.bool)
+    for t in range(T):
+        td = TensorDict(
+            {
+                "observation_history": history,
+                "step_count": torch.full((E, 1), K + t),
+                planner.target_return_key: condition[:, None],
+            },
+            [E],
+        )
+        with torch.no_grad():
+            td = planner(td)
+        next_obs, r, terminated = sim.step_batch(history[:, -1], td["action"].clamp(low_a, high_a))
+        alive[t] = ~ended
+        ended |= terminated
+        planned.append(td["plan"][:, 1])
+        reached.append(next_obs)
+        rewards.append(r)
+        history = torch.cat([history[:, 1:], next_obs[:, None]], dim=1)
+        if args.return_condition == "reduce":
+            condition = reduced_return_condition(condition, r.float(), gamma, low, high)
+    planned, reached = torch.stack(planned, 1), torch.stack(reached, 1)  # [E, T, D]
+    mask = alive.T.float()  # [E, T]
+    error = squared_error(normalizer, planned, reached)
+    count = mask.sum(0).clamp_min(1)
+    data_return = [float(reward[s : s + T].sum()) for s in first.tolist()]
+    return {
+        "rollout_from": "data",
+        "rollout_envs": E,
+        "data_start_step": K,
+        "data_episodes": episodes["episode"][chosen].tolist(),
+        "rollout_plan_nmse": float((error * mask).sum() / mask.sum()),
+        "rollout_plan_nmse_per_step": ((error * mask).sum(0) / count).tolist(),
+        "rollout_planned_forward_velocity": ((planned[..., vel] * mask).sum(0) / count).tolist(),
+        "rollout_reached_forward_velocity": ((reached[..., vel] * mask).sum(0) / count).tolist(),
+        "rollout_planned_pitch": ((planned[..., PITCH] * mask).sum(0) / count).tolist(),
+        "rollout_reached_pitch": ((reached[..., PITCH] * mask).sum(0) / count).tolist(),
+        "rollout_max_abs_pitch": (reached[..., PITCH].abs() * mask).amax(-1).tolist(),
+        "rollout_return_condition": args.return_condition,
+        "rollout_alive": mask.sum(0).tolist(),
+        "rollout_return": (torch.stack(rewards, 1) * mask).sum(-1).tolist(),
+        "data_return_same_steps": data_return,
+    }
+
+
 def plot(result: dict, path: Path) -> None:
     """Closed loop, per step: forward velocity planned (dashed) and reached (solid), the reached-vs-planned error,
     and the pitch planned (dashed) and reached (solid)."""
@@ -279,7 +379,9 @@ def plot(result: dict, path: Path) -> None:
     ax_p.legend(fontsize=7)
     ax_v.legend(fontsize=7)
     ax_e.legend(fontsize=7)
-    fig.suptitle(f"{result['task']}: closed loop from reset, {result['planners'][0]['rollout_envs']} episodes")
+    first = result["planners"][0]
+    start = f"step {first['data_start_step']} of the data's" if first.get("rollout_from") == "data" else "reset,"
+    fig.suptitle(f"{result['task']}: closed loop from {start} {first['rollout_envs']} episodes")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -202,7 +202,9 @@ def test_score_against_steps_plot(tmp_path):
 
 
 def test_scores_pipeline_tiny_and_resumes(tmp_path):
-    """Every stage of benchmarks/scores.py on a tiny PointMaze run; a second run redoes nothing."""
+    """Every stage of benchmarks/scores.py on a tiny PointMaze run; a second run redoes nothing. (Two teacher chunks,
+    one student chunk and the explicit times only: each evaluation is a process of its own, and the chunking is
+    tested on its own in test_train_in_chunks_stops_on_plateau.)"""
     out, work = tmp_path / "scores.json", tmp_path / "work"
     cmd = [
         sys.executable,
@@ -220,7 +222,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "--distill-steps",
         "4",
         "--distill-eval-every",
-        "2",
+        "4",
         "--episodes",
         "2",
         "--curve-episodes",
@@ -258,12 +260,13 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "2",
         "--cp-times",
         "5,0.63",
+        "--no-cp-default-times",
         "--teacher-denoiser",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
-    assert result["settings"]["distill_eval_every"] == 2 and result["settings"]["curve_seed"] == 1000
+    assert result["settings"]["distill_eval_every"] == 4 and result["settings"]["curve_seed"] == 1000
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     assert result["settings"]["distill_distance"] == "pseudo_huber"
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
@@ -288,22 +291,19 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         } <= set(e)
         assert e["episodes"] == 2 and e["seeds"] == [0]
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
-        assert [c["step"] for c in e["score_vs_distill_steps"]] == [2, 4]
+        assert [c["step"] for c in e["score_vs_distill_steps"]] == [4]
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
-        assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2, 2]
+        assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2]
         assert e["settings"] == result["settings"]
     cp = [e for e in result["entries"] if e["planner"] == "consistency"]
     dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
     for e in cp:  # w and the times picked together on the curve seed, two episodes each, the table's rows at the pick
-        assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0, 0.5, 1.0]
-        assert [p["times"] for p in e["guidance_selection"]] == [None, None, [5.0, 0.63], [5.0, 0.63]]
+        assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0]
+        assert [p["times"] for p in e["guidance_selection"]] == [[5.0, 0.63], [5.0, 0.63]]
         assert all(p["eval_seed"] == 1000 and p["episodes"] == 2 for p in e["guidance_selection"])
         best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
         assert e["guidance_scale"] == best["guidance_scale"]
-        if best["times"] is not None:  # N = 2 at the picked times, N = 1 from the first of them
-            assert e["times"] == best["times"][: e["steps"]]
-        else:
-            assert "times" not in e
+        assert e["times"] == best["times"][: e["steps"]]  # N = 2 at the picked times, N = 1 from the first of them
     assert result["settings"]["cp_times"] == [[5.0, 0.63]] and result["settings"]["teacher_denoiser"]
     (denoiser,) = [e for e in result["entries"] if e["planner"] == "teacher_denoiser"]  # at the student's pick
     cp2 = next(e for e in cp if e["steps"] == 2)
@@ -314,8 +314,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
     best = result["entries"][0]["teacher_steps"]
     assert {p.name for p in (run_dir / f"from_teacher_step{best}" / "distill").glob("step*.pt")} == {
-        "step2.pt",
-        "step4.pt",
+        "step4.pt"
     }  # the student lives beside the teacher checkpoint it was distilled from
     assert (out.with_name("scores_vs_steps.png")).is_file() and (
         out.with_name("scores_vs_training_steps.png")
@@ -377,13 +376,14 @@ def test_plateau_rule_against_its_standard_error():
     assert not scores.plateaued([point(50, 10), {"step": 1}])  # an unscored point is not a measurement
 
 
-def test_train_in_chunks_stops_on_plateau(tmp_path):
-    """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap."""
+def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
+    """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap. The
+    trainer is a stand-in that writes its step as text (no torch import per chunk), read back by step_of."""
     scores = _load("scores")
+    monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
     trainer = (
-        "import sys; from torchrl_cplan.checkpoint import save_checkpoint; "
-        "step = int(sys.argv[1].split('=')[1]); "
-        f"save_checkpoint({str(tmp_path / 'ckpt' / 'checkpoint.pt')!r}, {{'training': {{'step': step}}}})"
+        "import sys, pathlib; step = int(sys.argv[1].split('=')[1]); "
+        f"pathlib.Path({str(tmp_path / 'ckpt' / 'checkpoint.pt')!r}).write_text(str(step))"
     )
     (tmp_path / "ckpt").mkdir()
     by_step = {1: 10.0, 2: 30.0, 3: 30.5, 4: 60.0}

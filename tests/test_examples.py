@@ -660,45 +660,52 @@ def _own_minari_dataset(root, dataset_id="user/invertedpendulum/random-v0", step
     return dataset_id
 
 
-@pytest.mark.parametrize("task, references", [("null", "null"), ("inverted-pendulum", "[0.0,10.0]")])
-def test_a_task_of_the_users_own(task, references, tmp_path):
+def test_a_task_of_the_users_own(tmp_path):
     """A new environment needs no package code: a Minari dataset, env overrides (or a yaml), optional references.
-    Evaluation writes the returns either way, and normalised scores only where references are known."""
+    Evaluation writes the returns either way, and normalised scores only where references are known (the task
+    without them: the same checkpoint with its dataset section's task and references cleared, one training)."""
+    from torchrl_cplan.checkpoint import load_checkpoint, save_checkpoint
+
     dataset_id = _own_minari_dataset(tmp_path / "datasets")
     env = [
         "env=hopper-medium",
         "env.name=pendulum",
         f"env.dataset_id={dataset_id}",
-        f"env.task={task}",
+        "env.task=inverted-pendulum",
         "env.gym_id=InvertedPendulum-v5",
         "env.max_episode_steps=20",
-        f"env.reference_scores={references}",
+        "env.reference_scores=[0.0,10.0]",
         f"env.datasets_root={tmp_path / 'datasets'}",
         f"env.cache_root={tmp_path / 'cache'}",
     ]
     run_example("train_teacher.py", [*env, *TINY_NET, *COMMON, f"run_dir={tmp_path / 't'}", "train.steps=3"])
-    proc = run_example(
-        "evaluate.py",
-        [
-            f"checkpoint={tmp_path / 't' / 'checkpoint.pt'}",
-            f"run_dir={tmp_path / 'e'}",
-            "planner=dd",
-            "planner.num_steps=2",
-            "eval.episodes=2",
-            "eval.num_envs=2",
-            *COMMON,
-        ],
-    )
-    summary = json.loads((tmp_path / "e" / "results.json").read_text())
-    (result,) = summary["results"]
-    assert len(result["returns"]) == 2 and result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
-    if references == "null":
-        assert result["normalized_score_mean"] is None and result["reference_scores"] is None
-        assert f"no reference scores are known for task {dataset_id!r}" in summary["scores"]  # named by its data
-        assert summary["scores"] in proc.stdout and "return" in proc.stdout.splitlines()[0]
-    else:
-        assert result["reference_scores"] == [0.0, 10.0]
-        assert result["normalized_score_mean"] == pytest.approx(10 * result["return_mean"])
+    known = tmp_path / "t" / "checkpoint.pt"
+    unknown = tmp_path / "unknown.pt"
+    ckpt = load_checkpoint(known)
+    save_checkpoint(unknown, {**ckpt, "dataset": {**ckpt["dataset"], "task": None, "reference_scores": None}})
+    for checkpoint, run_dir in ((known, tmp_path / "e"), (unknown, tmp_path / "u")):
+        proc = run_example(
+            "evaluate.py",
+            [
+                f"checkpoint={checkpoint}",
+                f"run_dir={run_dir}",
+                "planner=dd",
+                "planner.num_steps=2",
+                "eval.episodes=2",
+                "eval.num_envs=2",
+                *COMMON,
+            ],
+        )
+        summary = json.loads((run_dir / "results.json").read_text())
+        (result,) = summary["results"]
+        assert len(result["returns"]) == 2 and result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
+        if checkpoint == unknown:
+            assert result["normalized_score_mean"] is None and result["reference_scores"] is None
+            assert f"no reference scores are known for task {dataset_id!r}" in summary["scores"]  # named by its data
+            assert summary["scores"] in proc.stdout and "return" in proc.stdout.splitlines()[0]
+        else:
+            assert result["reference_scores"] == [0.0, 10.0]
+            assert result["normalized_score_mean"] == pytest.approx(10 * result["return_mean"])
 
 
 @pytest.fixture(scope="session")
@@ -803,6 +810,57 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
 
     with pytest.raises(ValueError, match="'dd:x:path' is not"):
         parse_planner("dd:x:path")
+
+
+class _ReplayPlanner:
+    """A stand-in planner for the closed loop from data: the action the data took in the nearest data state, and a
+    plan of that state and the data's next state (what a perfect planner of the data would do)."""
+
+    history_length, target_return, target_return_key = 2, 0.5, "target_return"  # 0.5: no clamp at 0 or 1
+
+    def __init__(self, data):
+        self.data, self.conditions = data, []
+
+    def __call__(self, td):
+        obs = self.data.steps["observation"]
+        rows = torch.cdist(td["observation_history"][:, -1], obs).argmin(-1)
+        self.conditions.append(td["target_return"][:, 0].clone())
+        td["action"] = self.data.steps["action"][rows]
+        td["plan"] = torch.stack([obs[rows], self.data.steps["next", "observation"][rows]], 1)
+        return td
+
+
+def test_plan_feasibility_closed_loop_from_data(cheetah_checkpoints):
+    """``--rollout-from data``: a planner that replays the data's actions from the data's state at step K earns
+    the data's own return over the same steps and reaches its plans; the condition at K is the target reduced by
+    the data's rewards before K (the closed form for gamma = 1: target - sum(r) / (max - min))."""
+    from types import SimpleNamespace
+
+    from torchrl_cplan.checkpoint import load_checkpoint
+    from torchrl_cplan.data import load_checkpoint_dataset
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from plan_feasibility import Simulator, closed_loop_from_data
+
+    ckpt = load_checkpoint(cheetah_checkpoints[0])
+    data = load_checkpoint_dataset(ckpt["dataset"])
+    sim = Simulator("HalfCheetah-v5", data.obs_dim)
+    planner = _ReplayPlanner(data)
+    stats = {"gamma": 1.0, "min": -1000.0, "max": 1000.0}
+    args = SimpleNamespace(data_start_step=6, rollout_steps=5, rollout_envs=2, return_condition="reduce")
+    out = closed_loop_from_data(planner, data, sim, args, data.fit_normalizer(), vel=8, return_stats=stats)
+    assert out["rollout_return"] == pytest.approx(out["data_return_same_steps"], rel=1e-3, abs=1e-3)
+    assert out["rollout_plan_nmse"] < 1e-6 and out["rollout_alive"] == [2.0] * 5
+    reward = data.steps["next", "reward"].reshape(-1).double()
+    returns = [float(reward[s : s + n].sum()) for s, n in zip(data.episodes["start"], data.episodes["length"])]
+    assert out["data_episodes"] == sorted(range(len(returns)), key=lambda i: -returns[i])[:2]  # the best two
+    for i, episode in enumerate(out["data_episodes"]):
+        start = int(data.episodes["start"][episode])
+        before = float(reward[start : start + 6].sum())
+        assert float(planner.conditions[0][i]) == pytest.approx(0.5 - before / 2000.0, abs=1e-5)
+    with pytest.raises(ValueError, match="before the planner's history"):
+        early = SimpleNamespace(**{**vars(args), "data_start_step": 1})
+        closed_loop_from_data(planner, data, sim, early, None, vel=8, return_stats=stats)
 
 
 def test_denoising_error_script(teacher_checkpoint, tmp_path):

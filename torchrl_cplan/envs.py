@@ -115,9 +115,22 @@ class ReturnToGoCondition(TargetReturn):
         super().__init__(float(target_return), mode="reduce", in_keys=[in_key], out_keys=[out_key])
 
     def _apply_transform(self, reward: torch.Tensor, target_return: torch.Tensor) -> torch.Tensor:
-        span = self.high - self.low
-        raw = (self.low + target_return * span - reward) / self.gamma
-        return ((raw - self.low) / span).clamp(0.0, 1.0).to(target_return.dtype)
+        return reduced_return_condition(target_return, reward, self.gamma, self.low, self.high)
+
+
+def reduced_return_condition(
+    condition: torch.Tensor, reward: torch.Tensor, gamma: float, low: float, high: float
+) -> torch.Tensor:
+    """The normalised return condition after ``reward``: ``G' = (G - r) / gamma`` in raw units
+    (``G = low + condition (high - low)``), normalised back and clamped to [0, 1]; ``condition``'s dtype kept.
+
+    Examples:
+        >>> reduced_return_condition(torch.tensor([1.0]), torch.tensor([10.0]), 1.0, 0.0, 100.0)
+        tensor([0.9000])
+    """
+    span = high - low
+    raw = (low + condition * span - reward) / gamma
+    return ((raw - low) / span).clamp(0.0, 1.0).to(condition.dtype)
 
 
 def make_eval_env(
