@@ -169,6 +169,9 @@ def main(argv=None) -> dict:
     def nmse(x, y):
         return float(squared_error(normalizer, x, y).mean())
 
+    def per_dim(x, y):
+        return ((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean(0).tolist()
+
     low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
     with torch.no_grad():
         idm_action = idm(normalizer.normalize(current), normalizer.normalize(true_next)).clamp(low, high)
@@ -186,6 +189,8 @@ def main(argv=None) -> dict:
         one_step_change_nmse=nmse(true_next, current),
         data_action_nmse=nmse(reached_data, true_next),
         inverse_dynamics_nmse=nmse(reached_idm, true_next),
+        inverse_dynamics_nmse_per_dim=per_dim(reached_idm, true_next),
+        one_step_change_nmse_per_dim=per_dim(true_next, current),
         inverse_dynamics_action_mse=float(((idm_action - action) ** 2).mean()),
         data_forward_velocity=float(true_next[:, vel].mean()),
         planners=[],
@@ -207,6 +212,9 @@ def main(argv=None) -> dict:
             "checkpoint": path,
             "guidance_scale": float(planner.guidance_scale),
             "plan_nmse": nmse(reached, planned_next),
+            # per state dimension: which of them the planned next state misses (observation order)
+            "plan_nmse_per_dim": per_dim(reached, planned_next),
+            "plan_vs_data_nmse_per_dim": per_dim(planned_next, true_next),
             "plan_vs_data_nmse": nmse(planned_next, true_next),
             "planned_forward_velocity": float(planned_next[:, vel].mean()),
             "reached_forward_velocity": float(reached[:, vel].mean()),
@@ -250,19 +258,32 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats
     rollout = rollout.unsqueeze(0) if rollout.ndim == 1 else rollout  # [E, T]
     alive = first_episode_mask(rollout).float()
     planned, reached = rollout["plan"][..., 1, :], rollout["next", "observation"]
-    error = squared_error(normalizer, planned, reached)  # [E, T]
-    count = alive.sum(0).clamp_min(1)
     return {
         "rollout_envs": args.rollout_envs,
         "rollout_seed": args.rollout_seed,
-        "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
-        "rollout_plan_nmse_per_step": ((error * alive).sum(0) / count).tolist(),
-        "rollout_planned_forward_velocity": ((planned[..., vel] * alive).sum(0) / count).tolist(),
-        "rollout_reached_forward_velocity": ((reached[..., vel] * alive).sum(0) / count).tolist(),
-        "rollout_planned_pitch": ((planned[..., PITCH] * alive).sum(0) / count).tolist(),
-        "rollout_reached_pitch": ((reached[..., PITCH] * alive).sum(0) / count).tolist(),
-        "rollout_max_abs_pitch": (reached[..., PITCH].abs() * alive).amax(-1).tolist(),
+        **per_step_curves(normalizer, planned, reached, alive, vel),
         "rollout_return_condition": args.return_condition,
+    }
+
+
+def per_step_curves(normalizer, planned: torch.Tensor, reached: torch.Tensor, alive: torch.Tensor, vel: int) -> dict:
+    """The closed loop's curves from planned and reached next states ``[E, T, D]`` and the ``[E, T]`` float mask of
+    the steps that count: the reached-vs-planned error, the forward velocity and the pitch, per step (means over
+    the episodes that count there), each episode's largest pitch, and how many episodes count at each step."""
+    error = squared_error(normalizer, planned, reached)  # [E, T]
+    count = alive.sum(0).clamp_min(1)
+
+    def per_step(x: torch.Tensor) -> list[float]:
+        return ((x * alive).sum(0) / count).tolist()
+
+    return {
+        "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
+        "rollout_plan_nmse_per_step": per_step(error),
+        "rollout_planned_forward_velocity": per_step(planned[..., vel]),
+        "rollout_reached_forward_velocity": per_step(reached[..., vel]),
+        "rollout_planned_pitch": per_step(planned[..., PITCH]),
+        "rollout_reached_pitch": per_step(reached[..., PITCH]),
+        "rollout_max_abs_pitch": (reached[..., PITCH].abs() * alive).amax(-1).tolist(),
         "rollout_alive": alive.sum(0).tolist(),
     }
 
@@ -322,25 +343,15 @@ def closed_loop_from_data(planner, data, sim: Simulator, args, normalizer, vel: 
             condition = reduced_return_condition(condition, r.float(), gamma, low, high)
     planned, reached = torch.stack(planned, 1), torch.stack(reached, 1)  # [E, T, D]
     mask = alive.T.float()  # [E, T]
-    error = squared_error(normalizer, planned, reached)
-    count = mask.sum(0).clamp_min(1)
-    data_return = [float(reward[s : s + T].sum()) for s in first.tolist()]
     return {
         "rollout_from": "data",
         "rollout_envs": E,
         "data_start_step": K,
         "data_episodes": episodes["episode"][chosen].tolist(),
-        "rollout_plan_nmse": float((error * mask).sum() / mask.sum()),
-        "rollout_plan_nmse_per_step": ((error * mask).sum(0) / count).tolist(),
-        "rollout_planned_forward_velocity": ((planned[..., vel] * mask).sum(0) / count).tolist(),
-        "rollout_reached_forward_velocity": ((reached[..., vel] * mask).sum(0) / count).tolist(),
-        "rollout_planned_pitch": ((planned[..., PITCH] * mask).sum(0) / count).tolist(),
-        "rollout_reached_pitch": ((reached[..., PITCH] * mask).sum(0) / count).tolist(),
-        "rollout_max_abs_pitch": (reached[..., PITCH].abs() * mask).amax(-1).tolist(),
+        **per_step_curves(normalizer, planned, reached, mask, vel),
         "rollout_return_condition": args.return_condition,
-        "rollout_alive": mask.sum(0).tolist(),
         "rollout_return": (torch.stack(rewards, 1) * mask).sum(-1).tolist(),
-        "data_return_same_steps": data_return,
+        "data_return_same_steps": [float(reward[s : s + T].sum()) for s in first.tolist()],
     }
 
 

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -783,6 +784,8 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
     assert [(e["planner"], e["steps"]) for e in result["planners"]] == [("dd", 2), ("cp", 1)]
     for e in result["planners"]:
         assert e["plan_nmse"] > 0 and e["rollout_plan_nmse"] > 0
+        for key in ("plan_nmse", "plan_vs_data_nmse"):  # the per-dimension errors average to the whole
+            assert len(e[f"{key}_per_dim"]) == 17 and np.mean(e[f"{key}_per_dim"]) == pytest.approx(e[key], rel=1e-5)
         assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
         assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
         assert e["rollout_return_condition"] == "reduce" and len(e["rollout_max_abs_pitch"]) == 2
