@@ -1,5 +1,5 @@
 """The planner's compiled (``torch.compile``, inductor) and exported (``torch.export`` + AOTInductor) paths give the
-eager planner's actions. A tiny network (dim 8, mults (1, 2)) keeps each inductor build to seconds: two compiles
+eager planner's actions. A tiny network (dim 8, one level: mults (1,)) keeps each inductor build short: two compiles
 (one per planner) and one AOTInductor package in all."""
 
 import os
@@ -50,7 +50,7 @@ def one_compile_thread():
 
 def make_planner(method, num_steps=2, **kwargs):
     torch.manual_seed(0)
-    cfg = model_config(OBS, ACT, history_length=C, horizon=H, dim=8, dim_mults=(1, 2), inverse_dynamics_hidden=(32,))
+    cfg = model_config(OBS, ACT, history_length=C, horizon=H, dim=8, dim_mults=(1,), inverse_dynamics_hidden=(32,))
     normalizer = Normalizer.fit(torch.randn(200, OBS) * 2 + 1)
     h = build_inverse_dynamics(cfg)
     kwargs = {"history_length": C, "horizon": H, "seed": 0, **kwargs}
