@@ -70,8 +70,7 @@ def analyse(dataset_id: str, threshold: float, steps: list[int]) -> dict:
     index = starts[:, None] + torch.arange(T)
     inside = torch.arange(T) < lengths[:, None]
     pitch = torch.where(inside, obs[index.clamp_max(len(obs) - 1), PITCH].double(), torch.nan)  # [E, T]
-    rewards = data.steps["next", "reward"].reshape(-1).double()
-    returns = torch.where(inside, rewards[index.clamp_max(len(rewards) - 1)], 0.0).sum(-1)
+    returns = data.episode_returns()
     parts = (data.metadata.get("cplan") or {}).get("parts") or []
     ranges = [(p.get("role", f"part{k}"), *p["episodes"]) for k, p in enumerate(parts) if "episodes" in p]
     result = {

@@ -57,9 +57,14 @@ def sample_histories(data, history_length: int, batch: int, generator: torch.Gen
     return eligible[torch.randint(len(eligible), (batch,), generator=generator)]
 
 
+def squared_difference(normalizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``[..., D]``: the squared difference of ``[..., D]`` states, in normalised units."""
+    return (normalizer.normalize(x) - normalizer.normalize(y)) ** 2
+
+
 def squared_error(normalizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``[...]``: the mean squared difference of ``[..., D]`` states over D, in normalised units."""
-    return ((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean(-1)
+    return squared_difference(normalizer, x, y).mean(-1)
 
 
 class Simulator:
@@ -170,7 +175,7 @@ def main(argv=None) -> dict:
         return float(squared_error(normalizer, x, y).mean())
 
     def per_dim(x, y):
-        return ((normalizer.normalize(x) - normalizer.normalize(y)) ** 2).mean(0).tolist()
+        return squared_difference(normalizer, x, y).mean(0).tolist()
 
     low, high = (torch.as_tensor(sim.env.action_space.low), torch.as_tensor(sim.env.action_space.high))
     with torch.no_grad():
@@ -303,13 +308,12 @@ def closed_loop_from_data(planner, data, sim: Simulator, args, normalizer, vel: 
     if K < C:
         raise ValueError(f"--data-start-step {K} is before the planner's history of C = {C} states is observed.")
     episodes, reward = data.episodes, data.steps["next", "reward"].reshape(-1).double()
-    starts, lengths = episodes["start"].tolist(), episodes["length"].tolist()
-    returns = torch.tensor([float(reward[s : s + n].sum()) for s, n in zip(starts, lengths)])
-    returns[torch.as_tensor(lengths) < K + T] = -float("inf")
+    returns = data.episode_returns()
+    returns[episodes["length"] < K + T] = -float("inf")
     if int(torch.isfinite(returns).sum()) < E:
         raise ValueError(f"--rollout-envs {E}: fewer episodes than that last {K + T} steps (data-start-step + steps).")
     chosen = returns.argsort(descending=True)[:E]
-    first = torch.tensor([starts[i] + K for i in chosen.tolist()])  # the rows of step K
+    first = episodes["start"][chosen] + K  # the rows of step K
     obs = data.steps["observation"]
     history = torch.stack([obs[first - C + k] for k in range(C + 1)], dim=1)  # [E, C + 1, D]
     gamma, low, high = (float(return_stats[k]) for k in ("gamma", "min", "max"))

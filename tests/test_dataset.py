@@ -31,7 +31,7 @@ def assert_equals_minari(data: OfflineDataset, dataset_id: str, goal_keys=()):
     episodes = list(minari.load_dataset(dataset_id).iterate_episodes())
     assert data.num_episodes == len(episodes)
     assert len(data) == sum(len(ep.rewards) for ep in episodes)
-    steps = data.steps
+    steps, returns = data.steps, data.episode_returns()
     for i, ep in enumerate(episodes):
         T = len(ep.rewards)
         start = int(data.episodes["start"][i])
@@ -53,6 +53,7 @@ def assert_equals_minari(data: OfflineDataset, dataset_id: str, goal_keys=()):
         np.testing.assert_array_equal(steps["next", "done"][s, 0].numpy(), ep.terminations | ep.truncations)
         assert (steps["episode"][s] == ep.id).all()
         assert torch.equal(steps["step_count"][s], torch.arange(T))
+        assert float(returns[i]) == pytest.approx(float(ep.rewards.astype(np.float32).astype(np.float64).sum()))
     for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
         assert steps[key].dtype == torch.float32
     assert steps["observation"].abs().sum() > 0  # the MinariExperienceReplay defect stored zeros

@@ -111,6 +111,12 @@ class OfflineDataset:
         last = self.episodes["start"] + self.episodes["length"] - 1
         return self.steps["next", "observation"][last]
 
+    def episode_returns(self) -> torch.Tensor:
+        """The undiscounted return of every episode (the sum of its rewards), float64, shape ``[E]``."""
+        episode = torch.repeat_interleave(torch.arange(self.num_episodes), self.episodes["length"].clone())
+        rewards = self.steps["next", "reward"].reshape(-1).double()
+        return torch.zeros(self.num_episodes, dtype=torch.float64).index_add_(0, episode, rewards)
+
     def fit_normalizer(self, method: str = "gaussian", eps: float = 1e-6) -> Normalizer:
         """Fits a :class:`Normalizer` on every state of the dataset (``s_0..s_T`` of each episode).
 
