@@ -3,26 +3,16 @@ and every config override quoted elsewhere (inline code, ``benchmarks/scores.py 
 a key the stage configs have. A renamed key then fails here instead of in a user's shell."""
 
 import re
-from pathlib import Path
 
 import pytest
+from helpers import CONFIG_DIR, ROOT, compose
 from omegaconf import OmegaConf
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = ROOT / "examples" / "config"
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 STAGES = ("train_teacher", "distill", "evaluate", "quickstart")
 GROUPS = {p.name for p in CONFIG_DIR.iterdir() if p.is_dir()}  # env, logger, planner
 OVERRIDE = re.compile(r"^\+{0,2}[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)+=\S*$")  # dotted: a.b=...
 MISSING = object()
-
-
-def compose(name, overrides):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-        return hydra_compose(config_name=name, overrides=overrides)
 
 
 def commands(text):

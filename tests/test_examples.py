@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from helpers import ROOT, compose
 
-ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 sys.path.insert(0, str(EXAMPLES))
 
@@ -56,14 +56,6 @@ def run_example(script, overrides, timeout=120, check=True, **kwargs):
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
-
-
-def compose(name, overrides):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(EXAMPLES / "config"), version_base=None):
-        return hydra_compose(config_name=name, overrides=overrides)
 
 
 @pytest.fixture(scope="session")
