@@ -25,6 +25,7 @@ from torchrl_cplan.training import (
     check_replicas,
     gradient_steps,
     init_distributed,
+    native_bf16,
 )
 from torchrl_cplan.training import make_logger as _make_logger
 from torchrl_cplan.training import make_optimizer as _make_optimizer
@@ -49,6 +50,8 @@ def training_path(train_cfg: DictConfig, device: torch.device) -> str:
     precision = "bf16 autocast (float32 weights)" if train_cfg.get("amp") else "float32"
     if train_cfg.get("inference_amp") and not train_cfg.get("amp"):
         precision += " (the teacher step and target in bf16 autocast)"
+    if (train_cfg.get("amp") or train_cfg.get("inference_amp")) and not native_bf16(device):
+        precision += " [no native bf16 on this device: emulated, expect it slower than float32]"
     compiled = "torch.compile (inductor)" if train_cfg.get("compile") else "eager"
     return f"{device}, {precision}, {compiled}, {torch.get_num_threads()} threads"
 

@@ -154,6 +154,18 @@ class TestDistill:
             distill.train(cfg)
 
 
+def test_training_path_says_when_bf16_is_emulated(monkeypatch):
+    from omegaconf import OmegaConf
+
+    import utils
+
+    for native in (False, True):
+        monkeypatch.setattr(utils, "native_bf16", lambda device, native=native: native)
+        for train in ({"amp": True}, {"inference_amp": True}, {"amp": False}):
+            path = utils.training_path(OmegaConf.create(train), torch.device("cpu"))
+            assert ("emulated" in path) is (not native and train != {"amp": False}), (native, train, path)
+
+
 def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
     """train.amp=true (bf16 autocast on CPU) trains both stages: finite losses, float32 weights in the checkpoints."""
     import math

@@ -12,11 +12,19 @@ from torchrl_cplan.training import (
     ExponentialMovingAverage,
     capture_rng_state,
     make_logger,
+    native_bf16,
     parameters_fingerprint,
     restore_rng_state,
     wandb_mode,
     warmup_schedule,
 )
+
+
+@pytest.mark.parametrize("avx512_bf16, amx, native", [(False, False, False), (True, False, True), (False, True, True)])
+def test_native_bf16_on_cpu_is_avx512_bf16_or_amx(monkeypatch, avx512_bf16, amx, native):
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    assert native_bf16("cpu") is native and native_bf16(torch.device("cpu")) is native
 
 
 class TestExponentialMovingAverage:

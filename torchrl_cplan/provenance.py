@@ -19,15 +19,16 @@ import torch
 
 from torchrl_cplan._io import atomic_write
 
-__all__ = ["machine_info", "versions", "results_header", "write_json"]
+__all__ = ["cpu_features", "machine_info", "versions", "results_header", "write_json"]
 
 
 def machine_info(device: str | torch.device = "cpu") -> dict:
-    """Platform, CPU model and count, torch's thread count, the device (and the GPU's name on CUDA)."""
+    """Platform, CPU model, features and count, torch's thread count, the device (and the GPU's name on CUDA)."""
     device = str(device)
     info = {
         "platform": platform.platform(),
         "processor": _cpu_model(),
+        "cpu_features": cpu_features(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "device": device,
@@ -35,6 +36,22 @@ def machine_info(device: str | torch.device = "cpu") -> dict:
     if device.startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(device)
     return info
+
+
+def cpu_features() -> dict:
+    """What decides a CPU's speed here beyond its name (virtual machines often report a bare "Intel(R) Xeon(R)
+    Processor"): the vector ISA torch dispatches to (``"AVX512"``, ``"AVX2"``, ...) and whether bf16 runs natively
+    (AVX-512 BF16, AMX tiles), without which bf16 autocast is emulated and slower than float32.
+
+    Examples:
+        >>> sorted(cpu_features())
+        ['amx_tile', 'avx512_bf16', 'capability']
+    """
+    return {
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "avx512_bf16": torch.cpu._is_avx512_bf16_supported(),
+        "amx_tile": torch.cpu._is_amx_tile_supported(),
+    }
 
 
 def _cpu_model() -> str:

@@ -15,6 +15,7 @@ from torchrl_cplan.training.loop import (
     grad_norm_clip,
     gradient_steps,
     make_optimizer,
+    native_bf16,
     optimizer_step,
 )
 from torchrl_cplan.training.state import capture_rng_state, restore_rng_state, warmup_schedule
@@ -31,6 +32,7 @@ __all__ = [
     "gradient_steps",
     "init_distributed",
     "make_logger",
+    "native_bf16",
     "make_optimizer",
     "optimizer_step",
     "parameters_fingerprint",

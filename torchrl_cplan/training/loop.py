@@ -67,6 +67,18 @@ def autocast(device: torch.device, enabled: bool):
     return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=bool(enabled))
 
 
+def native_bf16(device: torch.device | str) -> bool:
+    """Whether ``device`` computes bf16 natively: AVX-512 BF16 or AMX on CPU, ``torch.cuda.is_bf16_supported()`` on
+    CUDA. Elsewhere bf16 autocast is emulated (on a 2-core AVX-512 CPU without either, a teacher step ran at 0.55x
+    float32's samples/s: docs/results.md, "Training throughput")."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return True
+
+
 def grad_norm_clip(params: Iterable[torch.nn.Parameter], max_norm: float | None) -> torch.Tensor:
     """Clips the gradients' global norm to ``max_norm`` (``None`` or 0: no clipping); returns the norm before."""
     params = [p for p in params if p.grad is not None]
