@@ -47,10 +47,14 @@ def cpu_features() -> dict:
         >>> sorted(cpu_features())
         ['amx_tile', 'avx512_bf16', 'capability']
     """
+
+    def has(name: str) -> bool:  # private torch.cpu probes; absent ones (older torch) read as False
+        return bool(getattr(torch.cpu, f"_is_{name}_supported", lambda: False)())
+
     return {
         "capability": torch.backends.cpu.get_cpu_capability(),
-        "avx512_bf16": torch.cpu._is_avx512_bf16_supported(),
-        "amx_tile": torch.cpu._is_amx_tile_supported(),
+        "avx512_bf16": has("avx512_bf16"),
+        "amx_tile": has("amx_tile"),
     }
 
 

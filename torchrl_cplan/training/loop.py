@@ -27,6 +27,7 @@ from typing import Callable, Iterable, Mapping
 import torch
 
 from torchrl_cplan.progress import progress_bar
+from torchrl_cplan.provenance import cpu_features
 from torchrl_cplan.training.state import warmup_schedule
 
 __all__ = [
@@ -75,7 +76,8 @@ def native_bf16(device: torch.device | str) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if device.type == "cpu":
-        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+        features = cpu_features()
+        return features["avx512_bf16"] or features["amx_tile"]
     return True
 
 
