@@ -129,6 +129,9 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--guidance-scale", type=float, default=None, help="every planner's w (default: each checkpoint's)"
     )
+    parser.add_argument(
+        "--temperature", type=float, default=1.0, help="every planner's noise scale (DD's code samples at 0.5)"
+    )
     parser.add_argument("--out", required=True, help="results JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -154,6 +157,7 @@ def main(argv=None) -> dict:
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
     w = {} if args.guidance_scale is None else {"guidance_scale": args.guidance_scale}
+    w["temperature"] = args.temperature
     planners = [
         TrajectoryPlanner.from_checkpoint(ckpt, method, num_steps=steps, return_plan=True, seed=args.seed, **w)
         for (method, steps, _), ckpt in zip(specs, ckpts)
@@ -216,6 +220,7 @@ def main(argv=None) -> dict:
             "steps": steps,
             "checkpoint": path,
             "guidance_scale": float(planner.guidance_scale),
+            "temperature": float(planner.sampler.temperature),
             "plan_nmse": nmse(reached, planned_next),
             # per state dimension: which of them the planned next state misses (observation order)
             "plan_nmse_per_dim": per_dim(reached, planned_next),

@@ -69,6 +69,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         if len(times) != int(num_steps):
             raise ValueError(f"planner.times holds {len(times)} times for N = {num_steps} steps: {times}.")
         sampler_options = {"times": times}
+    sampler_options["temperature"] = float(cfg.planner.get("temperature", 1.0))  # both planners with eval.compare
     planner = TrajectoryPlanner.from_checkpoint(
         cfg.checkpoint,
         method=method,
@@ -89,6 +90,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             [str(f) for f in functions],
             ode_steps=int(cfg.planner.ode_steps),
             sigma_min=planner.sampler.sigma_min,
+            temperature=planner.sampler.temperature,
         )
         sampler_options.update(consistency_function=planner.sampler.functions, ode_steps=planner.sampler.ode_steps)
     return_condition = str(cfg.planner.get("return_condition", "fixed"))

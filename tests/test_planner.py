@@ -290,6 +290,20 @@ class TestTrajectoryPlanner:
         with pytest.raises(ValueError, match="S_churn"):
             HeunPlanSampler(5, S_churn=-1.0)
 
+    @pytest.mark.parametrize("method", ["cp", "dd"])
+    def test_temperature(self, method):
+        """``temperature`` reaches the sampler; 0 is the DETERMINISTIC mode's zero latent."""
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        td = TensorDict({"observation_history": torch.randn(3, C + 1, OBS)}, [3])
+        cold = make_planner(method, 2, seed=0, temperature=0.0)
+        assert cold.sampler.temperature == 0.0
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            deterministic = make_planner(method, 2, seed=1)(td.clone())["action"]
+        torch.testing.assert_close(cold(td.clone())["action"], deterministic, rtol=0, atol=0)
+        warm, half = make_planner(method, 2, seed=0), make_planner(method, 2, seed=0, temperature=0.5)
+        assert not torch.allclose(warm(td.clone())["action"], half(td.clone())["action"])
+
     def test_open_loop(self):
         env = SerialEnv(2, hopper)
         planner = make_planner("cp", action_spec=env.action_spec, seed=0)

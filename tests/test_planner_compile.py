@@ -120,8 +120,8 @@ class TestExport:
     @pytest.mark.parametrize(
         "method, options",
         [
-            ("cp", {"num_steps": 3, "return_plan": True}),
-            ("dd", {"num_steps": 4, "S_churn": 5.0, "goal_key": "goal", "goal_dims": [0, 2]}),
+            ("cp", {"num_steps": 3, "return_plan": True, "temperature": 0.5}),
+            ("dd", {"num_steps": 4, "S_churn": 5.0, "goal_key": "goal", "goal_dims": [0, 2], "temperature": 0.5}),
             ("cp", {"num_steps": 2, "action_steps": 3}),
         ],
     )

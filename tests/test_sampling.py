@@ -4,7 +4,15 @@ import pytest
 import torch
 
 from torchrl_cplan import consistency_sampler, consistency_times, heun_sampler, karras_sigmas
-from torchrl_cplan.modules import ODEConsistencySampler, guided_denoise, heun_step, inpaint_history, to_d
+from torchrl_cplan.modules import (
+    ConsistencyPlanSampler,
+    HeunPlanSampler,
+    ODEConsistencySampler,
+    guided_denoise,
+    heun_step,
+    inpaint_history,
+    to_d,
+)
 
 SD = 0.5
 
@@ -220,6 +228,49 @@ class TestConsistencySampler:
             consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [80.0, 0.001], sigma_min=0.002)
         with pytest.raises(ValueError, match="times"):
             consistency_sampler(exact_consistency, torch.randn(1, 2, 2), [1.0, 80.0])
+
+
+class TestTemperature:
+    """``temperature`` tau scales every noise a plan sampler draws (Decision Diffuser's code samples at 0.5)."""
+
+    @pytest.mark.parametrize("tau", [0.0, 0.5, 1.0])
+    def test_heun_sample_std_is_tau_times_the_data_std(self, tau):
+        # the exact ODE of N(0, SD^2) maps x_T to x_T SD / sqrt(T^2 + SD^2): from tau T z, a std of tau SD T / ...
+        z = torch.randn(20_000, 1, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        out = HeunPlanSampler(64, temperature=tau)(gaussian_denoiser, z)
+        expected = tau * SD * 80.0 / math.sqrt(80.0**2 + SD**2)
+        assert out.std().item() == pytest.approx(expected, abs=0.01)  # 0.01: ~4 standard errors at tau = 1
+
+    def test_heun_churn_noise_is_scaled(self):
+        z, sig = torch.randn(3, 4, 2), karras_sigmas(6).flip(0).tolist()
+        sampler = HeunPlanSampler(6, S_churn=5.0, S_noise=1.5, temperature=0.5)
+        out = sampler(gaussian_denoiser, z, generator=torch.Generator().manual_seed(4))
+        gen = torch.Generator().manual_seed(4)
+        by_hand = heun_sampler(gaussian_denoiser, 0.5 * 80.0 * z, sig, S_churn=5.0, S_noise=0.75, generator=gen)
+        torch.testing.assert_close(out, by_hand)
+        assert "temperature=0.5" in repr(sampler) and "temperature" not in repr(HeunPlanSampler(6))
+
+    @pytest.mark.parametrize("sampler", ["student", "ode"])
+    def test_consistency_chain_by_hand(self, sampler):
+        eps, times, tau = 0.002, [80.0, 2.0], 0.3
+        z = torch.randn(2, 4, 3, dtype=torch.float64)
+        if sampler == "student":
+            out = ConsistencyPlanSampler(times=times, sigma_min=eps, temperature=tau)(
+                exact_consistency, z, generator=torch.Generator().manual_seed(5)
+            )
+        else:  # the teacher's exact ODE in the student's place: the same chain
+            ode = ODEConsistencySampler(gaussian_denoiser, times, ode_steps=256, sigma_min=eps, temperature=tau)
+            out = ode(None, z, generator=torch.Generator().manual_seed(5))
+        gen = torch.Generator().manual_seed(5)
+        x = exact_consistency(tau * 80.0 * z, 80.0)
+        x = x + tau * math.sqrt(2.0**2 - eps**2) * torch.randn(x.shape, generator=gen, dtype=x.dtype)
+        torch.testing.assert_close(out, exact_consistency(x, 2.0), rtol=1e-3 if sampler == "ode" else 1e-7, atol=1e-5)
+
+    @pytest.mark.parametrize("tau", [-0.5, float("nan"), float("inf")])
+    def test_bad_temperature(self, tau):
+        for make in (lambda: HeunPlanSampler(4, temperature=tau), lambda: ConsistencyPlanSampler(2, temperature=tau)):
+            with pytest.raises(ValueError, match="temperature"):
+                make()
 
 
 class TestODEConsistencySampler:

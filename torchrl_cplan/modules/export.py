@@ -73,6 +73,7 @@ class PlannerProgram(nn.Module):
         self.planner = planner
         self.with_step_count = bool(step_count)
         self.with_goal = planner.goal_key is not None
+        self._tau = float(getattr(sampler, "temperature", 1.0))
         if isinstance(sampler, ConsistencyPlanSampler):
             self.kind = "cp"
             self._times = [float(t) for t in sampler.times]
@@ -157,10 +158,10 @@ class PlannerProgram(nn.Module):
         f = self.planner.denoiser
         kwargs = {"return_to_go": return_to_go, "guidance_scale": guidance_scale}
         times, eps = self._times, self._eps
-        x = times[0] * noise[:, 0]
+        x = self._tau * times[0] * noise[:, 0]
         x = f(inpaint(x), self._level(times[0], x), **kwargs)
         for i, t in enumerate(times[1:], start=1):
-            x = x + math.sqrt(t**2 - eps**2) * noise[:, i]
+            x = x + self._tau * math.sqrt(t**2 - eps**2) * noise[:, i]
             x = f(inpaint(x), self._level(t, x), **kwargs)
         return inpaint(x)
 
@@ -171,7 +172,7 @@ class PlannerProgram(nn.Module):
         def denoise(y: torch.Tensor, sigma: float) -> torch.Tensor:
             return guided_denoise(denoiser, y, self._level(sigma, y), return_to_go, guidance_scale)
 
-        x, k = self._sigma_max * noise[:, 0], 1
+        x, k = self._tau * self._sigma_max * noise[:, 0], 1
         for t_hat, t_next, scale in self._steps:
             if scale is not None:
                 x = x + scale * noise[:, k]
@@ -213,7 +214,8 @@ class PlannerProgram(nn.Module):
 
 
 def _heun_schedule(sampler: HeunPlanSampler) -> list[tuple[float, float, float | None]]:
-    """``(t_hat, t_next, churn noise scale or None)`` per step, as :func:`heun_sampler` computes them."""
+    """``(t_hat, t_next, churn noise scale or None)`` per step, as :func:`heun_sampler` computes them (the scale
+    times the sampler's temperature, as :class:`HeunPlanSampler` passes it)."""
     levels = [float(s) for s in sampler.sigmas] + [0.0]
     churn = sampler.churn
     num_steps = len(levels) - 1
@@ -222,7 +224,7 @@ def _heun_schedule(sampler: HeunPlanSampler) -> list[tuple[float, float, float |
         in_range = churn["S_min"] <= t_cur <= churn["S_max"]
         gamma = min(churn["S_churn"] / num_steps, math.sqrt(2) - 1) if in_range else 0.0
         t_hat = t_cur * (1 + gamma)
-        scale = math.sqrt(t_hat**2 - t_cur**2) * churn["S_noise"] if gamma > 0 else None
+        scale = math.sqrt(t_hat**2 - t_cur**2) * churn["S_noise"] * sampler.temperature if gamma > 0 else None
         steps.append((t_hat, t_next, scale))
     return steps
 

@@ -220,14 +220,21 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         times: Sequence[float] | None = None,
         num_scales: int = 40,
         sigma_max: float | None = None,
+        temperature: float = 1.0,
         **kwargs,
     ) -> "TrajectoryPlanner":
         """The consistency planner: ``num_steps`` consistency steps with the guidance-conditioned student, at
         ``times`` or at evenly spaced indices of a ``num_scales`` Karras grid from ``sigma_max`` (default the
-        student's T) down to its ``sigma_min`` (:func:`~torchrl_cplan.modules.sampling.consistency_times`)."""
+        student's T) down to its ``sigma_min`` (:func:`~torchrl_cplan.modules.sampling.consistency_times`);
+        ``temperature`` scales its noise (see :class:`ConsistencyPlanSampler`)."""
         sigma_max = student.sigma_max if sigma_max is None else float(sigma_max)
         sampler = ConsistencyPlanSampler(
-            num_steps, times=times, num_scales=num_scales, sigma_min=student.sigma_min, sigma_max=sigma_max
+            num_steps,
+            times=times,
+            num_scales=num_scales,
+            sigma_min=student.sigma_min,
+            sigma_max=sigma_max,
+            temperature=temperature,
         )
         return cls(student, sampler, inverse_dynamics, normalizer, **kwargs)
 
@@ -241,13 +248,16 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         num_steps: int = 20,
         S_churn: float = 0.0,
         sigma_max: float | None = None,
+        temperature: float = 1.0,
         **kwargs,
     ) -> "TrajectoryPlanner":
         """The Decision Diffuser baseline: the EDM teacher, Heun with classifier-free guidance, ``num_steps`` levels
         (``S_churn > 0``: EDM's stochastic sampler, see :class:`HeunPlanSampler`) from ``sigma_max`` (default the
-        teacher's T) down to its ``sigma_min``."""
+        teacher's T) down to its ``sigma_min``; ``temperature`` scales its noise (Decision Diffuser's code: 0.5)."""
         sigma_max = teacher.sigma_max if sigma_max is None else float(sigma_max)
-        sampler = HeunPlanSampler(num_steps, sigma_min=teacher.sigma_min, sigma_max=sigma_max, S_churn=S_churn)
+        sampler = HeunPlanSampler(
+            num_steps, sigma_min=teacher.sigma_min, sigma_max=sigma_max, S_churn=S_churn, temperature=temperature
+        )
         return cls(teacher, sampler, inverse_dynamics, normalizer, **kwargs)
 
     @classmethod

@@ -129,6 +129,12 @@ def _as_levels(sigmas: Sequence[float] | torch.Tensor, name: str) -> list[float]
     return levels
 
 
+def _check_temperature(temperature: float) -> float:
+    if not (math.isfinite(temperature) and temperature >= 0):
+        raise ValueError(f"temperature must be finite and >= 0, found {temperature}.")
+    return float(temperature)
+
+
 def _noise_like(x: torch.Tensor, generator: torch.Generator | None, deterministic: bool) -> torch.Tensor:
     """Standard normal noise of ``x``'s shape from ``generator``, or zeros when ``deterministic``."""
     if deterministic:
@@ -208,6 +214,7 @@ def consistency_sampler(
     generator: torch.Generator | None = None,
     deterministic: bool = False,
     sigma_min: float | None = None,
+    temperature: float = 1.0,
     validate_args: bool = True,
 ) -> torch.Tensor:
     """Multistep consistency sampling (the paper's Algorithm 2, lines 5 to 10; Song et al. 2023, Algorithm 1).
@@ -226,6 +233,7 @@ def consistency_sampler(
         generator: source of the re-noising ``z``.
         deterministic: ``z = 0`` (TorchRL's ``DETERMINISTIC`` interaction type).
         sigma_min: eps; defaults to ``model.sigma_min``.
+        temperature: scale of the re-noising ``z`` (see :class:`ConsistencyPlanSampler`; 1: Algorithm 2).
         validate_args: check that ``x`` is finite (a device sync).
 
     Returns:
@@ -243,7 +251,7 @@ def consistency_sampler(
         kwargs["guidance_scale"] = guidance_scale
     x = model(inpaint(x), _full_sigma(levels[0], x), **kwargs)
     for t in levels[1:]:
-        x = x + math.sqrt(t**2 - eps**2) * _noise_like(x, generator, deterministic)
+        x = x + temperature * math.sqrt(t**2 - eps**2) * _noise_like(x, generator, deterministic)
         x = model(inpaint(x), _full_sigma(t, x), **kwargs)
     return inpaint(x)
 
@@ -278,6 +286,10 @@ class HeunPlanSampler:
             from the planner's generator. Decision Diffuser itself samples stochastically (DDPM); the paper's
             baseline and ours default to the ODE.
         S_min, S_max, S_noise: the noise-level range where churn applies, and the scale of its noise.
+        temperature: tau, the scale of every noise the sampler draws: the initial ``x_T = tau T z`` and the churn
+            (``S_noise tau``). 1 (default) samples the model's distribution; below 1 the plans concentrate towards
+            its modes, 0 is the zero latent of the deterministic mode. Decision Diffuser's code samples at 0.5 (its
+            DDPM draws ``0.5 randn`` for the first latent and every step).
     """
 
     kind = "dd"
@@ -293,6 +305,7 @@ class HeunPlanSampler:
         S_min: float = 0.0,
         S_max: float = float("inf"),
         S_noise: float = 1.0,
+        temperature: float = 1.0,
     ):
         if int(num_steps) != num_steps or num_steps < 1:
             raise ValueError(f"num_steps must be a positive integer, found {num_steps}.")
@@ -302,6 +315,7 @@ class HeunPlanSampler:
                 f"S_noise={S_noise}, S_min={S_min}, S_max={S_max}."
             )
         self.num_steps = int(num_steps)
+        self.temperature = _check_temperature(temperature)
         self.churn = {
             "S_churn": float(S_churn),
             "S_min": float(S_min),
@@ -319,11 +333,14 @@ class HeunPlanSampler:
         return 2 * self.num_steps - 1
 
     def __call__(self, denoiser: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
-        return heun_sampler(denoiser, self.sigmas[0] * noise, self.sigmas, **self.churn, **kwargs)
+        tau = self.temperature
+        churn = {**self.churn, "S_noise": self.churn["S_noise"] * tau}
+        return heun_sampler(denoiser, tau * self.sigmas[0] * noise, self.sigmas, **churn, **kwargs)
 
     def __repr__(self) -> str:
         churn = f", S_churn={self.churn['S_churn']}" if self.churn["S_churn"] > 0 else ""
-        return f"HeunPlanSampler(num_steps={self.num_steps}{churn})"
+        tau = f", temperature={self.temperature}" if self.temperature != 1 else ""
+        return f"HeunPlanSampler(num_steps={self.num_steps}{churn}{tau})"
 
 
 class ConsistencyPlanSampler:
@@ -333,6 +350,8 @@ class ConsistencyPlanSampler:
         num_steps: N, the number of network evaluations.
         times: an explicit decreasing list of times starting at T (overrides ``num_steps``).
         num_scales, sigma_min, sigma_max, rho: the Karras grid the default times are taken from.
+        temperature: tau, the scale of every noise drawn: the initial ``x_T = tau T z`` and each re-noising
+            ``tau sqrt(t_n^2 - eps^2) z`` (1, the default: Algorithm 2; 0: the deterministic mode's zero latent).
     """
 
     kind = "cp"
@@ -345,6 +364,7 @@ class ConsistencyPlanSampler:
         sigma_min: float = 0.002,
         sigma_max: float = 80.0,
         rho: float = 7.0,
+        temperature: float = 1.0,
     ):
         if times is None:  # a grid with at least num_steps + 1 points, so that any N has distinct times
             times = consistency_times(num_steps, max(num_scales, num_steps + 1), sigma_min, sigma_max, rho)
@@ -353,6 +373,7 @@ class ConsistencyPlanSampler:
             raise ValueError("times must hold at least one time.")
         self.num_steps = len(self.times)
         self.sigma_min = float(sigma_min)
+        self.temperature = _check_temperature(temperature)
 
     @property
     def network_calls(self) -> int:
@@ -360,10 +381,13 @@ class ConsistencyPlanSampler:
         return self.num_steps
 
     def __call__(self, model: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
-        return consistency_sampler(model, self.times[0] * noise, self.times, sigma_min=self.sigma_min, **kwargs)
+        tau = self.temperature
+        x = tau * self.times[0] * noise
+        return consistency_sampler(model, x, self.times, sigma_min=self.sigma_min, temperature=tau, **kwargs)
 
     def __repr__(self) -> str:
-        return f"ConsistencyPlanSampler(times={[round(t, 4) for t in self.times]})"
+        tau = f", temperature={self.temperature}" if self.temperature != 1 else ""
+        return f"ConsistencyPlanSampler(times={[round(t, 4) for t in self.times]}{tau})"
 
 
 class ODEConsistencySampler:
@@ -382,6 +406,7 @@ class ODEConsistencySampler:
         ode_steps: Heun levels of each ODE solve (``2 ode_steps - 1`` guided teacher calls); 1 is one Euler step
             to 0, the guided denoiser ``D_w(x; t)`` itself (the teacher as a one-step "student").
         sigma_min, rho: the Karras grid of the solves; ``sigma_min`` is also the re-noising's eps.
+        temperature: the scale of the initial latent and the re-noising, as in :class:`ConsistencyPlanSampler`.
 
     Examples:
         >>> D = lambda x, sigma, **kw: x * 0.25 / (sigma[:, None, None] ** 2 + 0.25)  # exact for N(0, 0.25 I)
@@ -400,8 +425,10 @@ class ODEConsistencySampler:
         ode_steps: int = 10,
         sigma_min: float = 0.002,
         rho: float = 7.0,
+        temperature: float = 1.0,
     ):
         self.teacher = teacher
+        self.temperature = _check_temperature(temperature)
         self.times = _as_levels(times, "times")
         self.functions = list(functions) if functions is not None else ["ode"] * len(self.times)
         if len(self.functions) != len(self.times) or not set(self.functions) <= {"ode", "student"}:
@@ -453,7 +480,7 @@ class ODEConsistencySampler:
 
         return consistency_sampler(
             f,
-            self.times[0] * noise,
+            self.temperature * self.times[0] * noise,
             self.times,
             return_to_go=return_to_go,
             guidance_scale=guidance_scale,
@@ -461,6 +488,7 @@ class ODEConsistencySampler:
             generator=generator,
             deterministic=deterministic,
             sigma_min=self.sigma_min,
+            temperature=self.temperature,
             validate_args=validate_args,
         )
 
