@@ -156,10 +156,11 @@ def main(argv=None) -> dict:
         other = ckpt["dataset"]["id"]
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
-    w = {} if args.guidance_scale is None else {"guidance_scale": args.guidance_scale}
-    w["temperature"] = args.temperature
+    options = {"temperature": args.temperature}
+    if args.guidance_scale is not None:
+        options["guidance_scale"] = args.guidance_scale
     planners = [
-        TrajectoryPlanner.from_checkpoint(ckpt, method, num_steps=steps, return_plan=True, seed=args.seed, **w)
+        TrajectoryPlanner.from_checkpoint(ckpt, method, num_steps=steps, return_plan=True, seed=args.seed, **options)
         for (method, steps, _), ckpt in zip(specs, ckpts)
     ]
     # the first checkpoint's inverse dynamics and normaliser (a student carries its teacher's)

@@ -73,7 +73,6 @@ class PlannerProgram(nn.Module):
         self.planner = planner
         self.with_step_count = bool(step_count)
         self.with_goal = planner.goal_key is not None
-        self._tau = float(getattr(sampler, "temperature", 1.0))
         if isinstance(sampler, ConsistencyPlanSampler):
             self.kind = "cp"
             self._times = [float(t) for t in sampler.times]
@@ -88,6 +87,7 @@ class PlannerProgram(nn.Module):
             raise TypeError(
                 f"Only planners with a ConsistencyPlanSampler or a HeunPlanSampler can be exported, found {sampler!r}."
             )
+        self._tau = float(sampler.temperature)
 
     @property
     def noise_shape(self) -> tuple[int, int, int]:
@@ -214,17 +214,17 @@ class PlannerProgram(nn.Module):
 
 
 def _heun_schedule(sampler: HeunPlanSampler) -> list[tuple[float, float, float | None]]:
-    """``(t_hat, t_next, churn noise scale or None)`` per step, as :func:`heun_sampler` computes them (the scale
-    times the sampler's temperature, as :class:`HeunPlanSampler` passes it)."""
+    """``(t_hat, t_next, churn noise scale or None)`` per step, as :func:`heun_sampler` computes them from the
+    sampler's :attr:`~HeunPlanSampler.sampled_churn`."""
     levels = [float(s) for s in sampler.sigmas] + [0.0]
-    churn = sampler.churn
+    churn = sampler.sampled_churn
     num_steps = len(levels) - 1
     steps = []
     for t_cur, t_next in zip(levels[:-1], levels[1:]):
         in_range = churn["S_min"] <= t_cur <= churn["S_max"]
         gamma = min(churn["S_churn"] / num_steps, math.sqrt(2) - 1) if in_range else 0.0
         t_hat = t_cur * (1 + gamma)
-        scale = math.sqrt(t_hat**2 - t_cur**2) * churn["S_noise"] * sampler.temperature if gamma > 0 else None
+        scale = math.sqrt(t_hat**2 - t_cur**2) * churn["S_noise"] if gamma > 0 else None
         steps.append((t_hat, t_next, scale))
     return steps
 

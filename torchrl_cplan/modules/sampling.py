@@ -332,10 +332,14 @@ class HeunPlanSampler:
         """Denoiser forward passes per plan."""
         return 2 * self.num_steps - 1
 
+    @property
+    def sampled_churn(self) -> dict[str, float]:
+        """The churn options :func:`heun_sampler` runs with: ``S_noise`` times the temperature."""
+        return {**self.churn, "S_noise": self.churn["S_noise"] * self.temperature}
+
     def __call__(self, denoiser: Callable, noise: torch.Tensor, **kwargs) -> torch.Tensor:
-        tau = self.temperature
-        churn = {**self.churn, "S_noise": self.churn["S_noise"] * tau}
-        return heun_sampler(denoiser, tau * self.sigmas[0] * noise, self.sigmas, **churn, **kwargs)
+        x = self.temperature * self.sigmas[0] * noise
+        return heun_sampler(denoiser, x, self.sigmas, **self.sampled_churn, **kwargs)
 
     def __repr__(self) -> str:
         churn = f", S_churn={self.churn['S_churn']}" if self.churn["S_churn"] > 0 else ""
