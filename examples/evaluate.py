@@ -70,6 +70,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
             raise ValueError(f"planner.times holds {len(times)} times for N = {num_steps} steps: {times}.")
         sampler_options = {"times": times}
     sampler_options["temperature"] = float(cfg.planner.get("temperature", 1.0))  # both planners with eval.compare
+    episode_latent = bool(cfg.planner.get("episode_latent", False))  # both planners with eval.compare
     planner = TrajectoryPlanner.from_checkpoint(
         cfg.checkpoint,
         method=method,
@@ -79,6 +80,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         target_return=float(cfg.planner.target_return),
         return_plan=bool(ev.draw_plans),
         compile=cfg.planner.get("compile", False),  # true, or a dict of torch.compile kwargs
+        episode_latent=episode_latent,
         **sampler_options,
     )
     functions = cfg.planner.get("consistency_function") if method == "cp" else None
@@ -151,6 +153,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "return_condition": return_condition,
         "network_calls_per_action": planner.network_calls,
         **sampler_options,
+        "episode_latent": episode_latent,
         "episodes": int(len(returns)),
         "seeds": [int(s) for s in ev.seeds],
         "reference_scores": None if references is None else list(references),

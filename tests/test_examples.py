@@ -242,6 +242,7 @@ class TestEvaluate:
                 "planner=dd",
                 "planner.S_churn=5",
                 "planner.temperature=0.5",  # both planners' noise scale
+                "planner.episode_latent=true",  # one latent per episode (the primer carries it through env.step)
                 "planner.return_condition=reduce",  # the condition updated by the rewards (envs.ReturnToGoCondition)
             ],
         )
@@ -254,7 +255,7 @@ class TestEvaluate:
             assert r["episodes"] == 2 and len(r["returns"]) == 2 and r["ms_per_action_median"] > 0
             assert r["env_steps_per_second"] > 0
             assert "steps_to_goal_mean" in r and 0 <= r["success_rate"] <= 1
-            assert r["return_condition"] == "reduce" and r["temperature"] == 0.5
+            assert r["return_condition"] == "reduce" and r["temperature"] == 0.5 and r["episode_latent"] is True
         assert ("to goal" in proc.stdout) == summary["goal_conditioned"]  # the maze columns for goal-conditioned data
         assert rows[("dd", 2)]["network_calls_per_action"] == 3
         assert rows[("dd", 2)]["S_churn"] == 5.0 and "S_churn" not in rows[("cp", 2)]

@@ -304,6 +304,53 @@ class TestTrajectoryPlanner:
         warm, half = make_planner(method, 2, seed=0), make_planner(method, 2, seed=0, temperature=0.5)
         assert not torch.allclose(warm(td.clone())["action"], half(td.clone())["action"])
 
+    def test_episode_latent(self):
+        """One latent per episode: drawn where ``is_init`` is set, carried otherwise; with Heun at S_churn = 0 it is
+        the only noise, so a carried latent and the same history give the same action."""
+        planner = make_planner("dd", 3, seed=0, episode_latent=True)
+        assert "plan_latent" in planner.out_keys and "is_init" in planner.in_keys
+        history = torch.randn(2, C + 1, OBS)
+        start = TensorDict({"observation_history": history, "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+        first = planner(start.clone())
+        z = first["plan_latent"]
+        assert z.shape == (2, C + H, OBS) and z.std() > 0.5
+        carried = first.clone().set("is_init", torch.zeros(2, 1, dtype=torch.bool))
+        again = planner(carried)
+        assert torch.equal(again["plan_latent"], z) and torch.equal(again["action"], first["action"])
+        fresh = planner(start.clone())  # a new episode: a new latent, so (almost surely) a new action
+        assert not torch.equal(fresh["plan_latent"], z) and not torch.equal(fresh["action"], first["action"])
+        partial = first.clone().set("is_init", torch.tensor([[True], [False]]))
+        out = planner(partial)["plan_latent"]
+        assert not torch.equal(out[0], z[0]) and torch.equal(out[1], z[1])
+        # without the option every plan draws afresh
+        plain = make_planner("dd", 3, seed=0)
+        assert "plan_latent" not in plain(start.clone()).keys()
+        with pytest.raises(KeyError, match="is_init"):
+            planner(TensorDict({"observation_history": history}, [2]))
+        with pytest.raises(ValueError, match="plan_latent"):
+            planner(first.clone().set("plan_latent", torch.zeros(2, C + H, OBS + 1)))
+
+    @pytest.mark.parametrize("layout", ["serial", "parallel-per-worker"])
+    def test_episode_latent_rollout_with_partial_resets(self, layout):
+        """The primer carries the latent through env.step; each reset (every `limit` steps) draws a new one."""
+        limits = (5, 7)
+        planner = make_planner("cp", seed=0, episode_latent=True)
+        makers = [functools.partial(hopper, max_episode_steps=m) for m in limits]
+        if layout == "serial":
+            env = TransformedEnv(SerialEnv(2, makers), planner.make_env_transforms())
+        else:
+            env = ParallelEnv(2, [functools.partial(_worker, m, planner) for m in makers], mp_start_method="fork")
+        try:
+            env.set_seed(0)
+            z = env.rollout(12, planner, break_when_any_done=False)["plan_latent"]
+        finally:
+            if not env.is_closed:
+                env.close()
+        assert z.shape == (2, 12, C + H, OBS)
+        for i, limit in enumerate(limits):
+            kept = [torch.equal(z[i, t], z[i, t - 1]) for t in range(1, 12)]
+            assert kept == [t % limit != 0 for t in range(1, 12)], (limit, kept)
+
     def test_open_loop(self):
         env = SerialEnv(2, hopper)
         planner = make_planner("cp", action_spec=env.action_spec, seed=0)

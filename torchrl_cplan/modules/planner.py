@@ -119,6 +119,12 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             actions instead of errors.
         compile: ``True`` or a dict of ``torch.compile`` keyword arguments: every network call goes through
             ``torch.compile(denoiser)`` (see :meth:`compile_denoiser`); ``False`` (default): eager.
+        episode_latent: draw the plan's initial latent ``z [C+H, obs_dim]`` once per episode (where ``is_init`` is
+            set) and reuse it for every plan of that episode, carried in the tensordict under ``latent_key`` (the
+            primer of :meth:`make_env_transforms` declares it), instead of a fresh draw per plan (``False``, the
+            paper's): consecutive plans then follow one draw of the model's spread, and with a deterministic sampler
+            (Heun, ``S_churn = 0``) each plan is a function of the history and that draw. The consistency sampler's
+            re-noising between steps stays fresh. ``temperature`` scales the latent as usual.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
             ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
             from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
@@ -157,9 +163,12 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         guidance_scale_key: NestedKey = "guidance_scale",
         goal_key: NestedKey | None = None,
         goal_dims: Sequence[int] | None = None,
+        latent_key: NestedKey = "plan_latent",
+        is_init_key: NestedKey = "is_init",
         return_plan: bool = False,
         action_steps: int = 1,
         guidance_check: str = "warn",
+        episode_latent: bool = False,
         validate_args: bool | None = None,
         compile: bool | Mapping[str, Any] | None = False,
         seed: int | None = None,
@@ -197,8 +206,13 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         self.goal_dims = None if goal_dims is None else [int(d) for d in goal_dims]
         self.return_plan = bool(return_plan)
         self.action_steps = int(action_steps)
+        self.episode_latent = bool(episode_latent)
+        self.latent_key, self.is_init_key = latent_key, is_init_key
         self.in_keys = [history_key] + ([goal_key] if goal_key is not None else [])
         self.out_keys = [action_key] + ([plan_key] if return_plan else [])
+        if self.episode_latent:
+            self.in_keys += [is_init_key, latent_key]
+            self.out_keys += [latent_key]
         self._init_validate_args(validate_args)
         self._seed = seed
         self._generator: torch.Generator | None = None
@@ -292,15 +306,19 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         return out
 
     def make_env_transforms(self):
-        """The transforms this policy needs on a ``TransformedEnv``: ``StepCounter``, ``CatFrames``, ``InitTracker``.
+        """The transforms this policy needs on a ``TransformedEnv``: ``StepCounter``, ``CatFrames``, ``InitTracker``
+        (and, with ``episode_latent``, a ``TensorDictPrimer`` declaring the episode's latent).
 
         ``CatFrames(N=C+1, padding="same")`` stacks the last ``C + 1`` observations, repeating the first one after a
         reset (per environment, so partial resets of batched environments work); ``StepCounter`` lets the planner
-        check the padding; ``InitTracker`` marks resets (needed by :meth:`open_loop` and expected by collectors).
+        check the padding; ``InitTracker`` marks resets (needed by :meth:`open_loop`, ``episode_latent`` and expected
+        by collectors). The primer makes ``latent_key [C+H, obs_dim]`` an environment key, so that it survives
+        ``env.step`` in every layout (``ParallelEnv`` with per-worker transforms included).
         """
-        from torchrl.envs.transforms import CatFrames, Compose, InitTracker, StepCounter
+        from torchrl.data import Unbounded
+        from torchrl.envs.transforms import CatFrames, Compose, InitTracker, StepCounter, TensorDictPrimer
 
-        return Compose(
+        transforms = Compose(
             StepCounter(step_count_key=self.step_count_key),
             CatFrames(
                 N=self.history_length + 1,
@@ -309,8 +327,12 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
                 out_keys=[self.history_key],
                 padding="same",
             ),
-            InitTracker(),
+            InitTracker(init_key=self.is_init_key),
         )
+        if self.episode_latent:
+            shape = (self.history_length + self.horizon, self.obs_dim)
+            transforms.append(TensorDictPrimer({self.latent_key: Unbounded(shape=shape)}, expand_specs=True))
+        return transforms
 
     def open_loop(self, n_steps: int) -> "OpenLoopPlanner":
         """An :class:`OpenLoopPlanner` executing ``n_steps`` planned actions per plan (shares this planner's networks).
@@ -346,9 +368,12 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             "guidance_scale_key": self.guidance_scale_key,
             "goal_key": self.goal_key,
             "goal_dims": self.goal_dims,
+            "latent_key": self.latent_key,
+            "is_init_key": self.is_init_key,
             "return_plan": self.return_plan,
             "action_steps": self.action_steps,
             "guidance_check": self.guidance_check,
+            "episode_latent": self.episode_latent,
             "validate_args": self.validate_args,
             "compile": False if self._compile_options is None else dict(self._compile_options),
             "seed": self._seed,
@@ -530,6 +555,27 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
     def _read_goal(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
         return get_entry(tensordict, self.goal_key).to(self.device, torch.float32).reshape(batch, -1)
 
+    def _episode_latent(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
+        """The episode's latent ``[B, C+H, D]``: the carried one, or ``fresh`` where an episode starts (``is_init``)
+        or none is carried yet."""
+        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
+        is_init = get_entry(tensordict, self.is_init_key, hint=f"episode_latent=True needs it (InitTracker). {hint}")
+        latent = tensordict.get(self.latent_key, default=None)
+        if latent is None:
+            return fresh
+        batch = fresh.shape[0]
+        if latent.numel() != fresh.numel() or tuple(latent.shape[-2:]) != tuple(fresh.shape[1:]):
+            raise ValueError(
+                f"{self.latent_key!r} must have shape [*B, {fresh.shape[1]}, {fresh.shape[2]}] (C + H rows of the "
+                f"plan, {batch} in all), found {list(latent.shape)}."
+            )
+        if is_init.numel() != batch:
+            raise ValueError(
+                f"{self.is_init_key!r} must hold one flag per environment ({batch}), found {list(is_init.shape)}."
+            )
+        start = is_init.reshape(batch, 1, 1).to(fresh.device, torch.bool)
+        return torch.where(start, fresh, latent.reshape(fresh.shape).to(fresh.device, fresh.dtype))
+
     def _per_call(self, tensordict: TensorDictBase, key: NestedKey, default: float, batch: int) -> torch.Tensor:
         value = tensordict.get(key, default=None)
         if value is None:
@@ -566,6 +612,8 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             if deterministic
             else torch.randn(shape, generator=generator, device=self.device)
         )
+        if self.episode_latent and not deterministic:
+            noise = self._episode_latent(tensordict, noise)
         denoiser = self._network()
         if self.compiled and self.device.type == "cuda":
             torch.compiler.cudagraph_mark_step_begin()  # a new plan: CUDA graphs may reuse the last plan's buffers
@@ -585,6 +633,8 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             self._check_action(action)
         action = self._clamp(action)
         tensordict.set(self.action_key, action.reshape(*batch_shape, *action.shape[1:]))
+        if self.episode_latent:
+            tensordict.set(self.latent_key, noise.reshape(*batch_shape, length, self.obs_dim))
         if self.return_plan:
             plan_env = self.normalizer.unnormalize(plan[:, self.history_length :])
             tensordict.set(self.plan_key, plan_env.reshape(*batch_shape, self.horizon, self.obs_dim))
