@@ -132,6 +132,11 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--temperature", type=float, default=1.0, help="every planner's noise scale (DD's code samples at 0.5)"
     )
+    parser.add_argument(
+        "--episode-latent",
+        action="store_true",
+        help="every planner draws one initial latent per episode (TrajectoryPlanner's episode_latent)",
+    )
     parser.add_argument("--out", required=True, help="results JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -156,7 +161,7 @@ def main(argv=None) -> dict:
         other = ckpt["dataset"]["id"]
         if other != ds["id"]:
             raise ValueError(f"--planners: {path} was trained on {other}, {specs[0][2]} on {ds['id']}.")
-    options = {"temperature": args.temperature}
+    options = {"temperature": args.temperature, "episode_latent": args.episode_latent}
     if args.guidance_scale is not None:
         options["guidance_scale"] = args.guidance_scale
     planners = [
@@ -222,6 +227,7 @@ def main(argv=None) -> dict:
             "checkpoint": path,
             "guidance_scale": float(planner.guidance_scale),
             "temperature": float(planner.sampler.temperature),
+            "episode_latent": planner.episode_latent,
             "plan_nmse": nmse(reached, planned_next),
             # per state dimension: which of them the planned next state misses (observation order)
             "plan_nmse_per_dim": per_dim(reached, planned_next),
@@ -280,12 +286,16 @@ def closed_loop(planner, dataset: dict, args, normalizer, vel: int, return_stats
 def per_step_curves(normalizer, planned: torch.Tensor, reached: torch.Tensor, alive: torch.Tensor, vel: int) -> dict:
     """The closed loop's curves from planned and reached next states ``[E, T, D]`` and the ``[E, T]`` float mask of
     the steps that count: the reached-vs-planned error, the forward velocity and the pitch, per step (means over
-    the episodes that count there), each episode's largest pitch, and how many episodes count at each step."""
+    the episodes that count there), each episode's largest pitch and its pitch and forward velocity at every step
+    (``[E][T]``, ``None`` where it does not count), and how many episodes count at each step."""
     error = squared_error(normalizer, planned, reached)  # [E, T]
     count = alive.sum(0).clamp_min(1)
 
     def per_step(x: torch.Tensor) -> list[float]:
         return ((x * alive).sum(0) / count).tolist()
+
+    def per_episode(x: torch.Tensor) -> list[list[float | None]]:
+        return [[v if a else None for v, a in zip(xs, alives)] for xs, alives in zip(x.tolist(), alive.tolist())]
 
     return {
         "rollout_plan_nmse": float((error * alive).sum() / alive.sum()),
@@ -295,6 +305,8 @@ def per_step_curves(normalizer, planned: torch.Tensor, reached: torch.Tensor, al
         "rollout_planned_pitch": per_step(planned[..., PITCH]),
         "rollout_reached_pitch": per_step(reached[..., PITCH]),
         "rollout_max_abs_pitch": (reached[..., PITCH].abs() * alive).amax(-1).tolist(),
+        "rollout_reached_pitch_per_episode": per_episode(reached[..., PITCH]),
+        "rollout_reached_forward_velocity_per_episode": per_episode(reached[..., vel]),
         "rollout_alive": alive.sum(0).tolist(),
     }
 

@@ -767,6 +767,7 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
             "reduce",
             "--guidance-scale",
             "2",
+            "--episode-latent",
             "--out",
             str(out),
         ],
@@ -795,8 +796,12 @@ def test_plan_feasibility_script(cheetah_checkpoints, teacher_checkpoint, tmp_pa
         assert len(e["rollout_planned_forward_velocity"]) == len(e["rollout_plan_nmse_per_step"]) == 3
         assert e["rollout_alive"] == [2.0, 2.0, 2.0]  # HalfCheetah never terminates
         assert e["rollout_return_condition"] == "reduce" and len(e["rollout_max_abs_pitch"]) == 2
-        assert e["guidance_scale"] == 2.0
+        assert e["guidance_scale"] == 2.0 and e["episode_latent"] is True
         assert max(map(abs, e["rollout_reached_pitch"])) <= max(e["rollout_max_abs_pitch"]) + 1e-6
+        traces = np.asarray(e["rollout_reached_pitch_per_episode"], dtype=float)  # [E, T]: the means are theirs
+        assert traces.shape == (2, 3) and np.allclose(traces.mean(0), e["rollout_reached_pitch"], atol=1e-6)
+        assert np.allclose(np.abs(traces).max(1), e["rollout_max_abs_pitch"], atol=1e-6)
+        assert np.asarray(e["rollout_reached_forward_velocity_per_episode"]).shape == (2, 3)
     assert out.with_suffix(".png").is_file()
     bad = subprocess.run(
         [

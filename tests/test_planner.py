@@ -325,8 +325,10 @@ class TestTrajectoryPlanner:
         # without the option every plan draws afresh
         plain = make_planner("dd", 3, seed=0)
         assert "plan_latent" not in plain(start.clone()).keys()
+        # a first call outside an environment draws afresh; a carried latent needs is_init to tell episodes apart
+        assert planner(TensorDict({"observation_history": history}, [2]))["plan_latent"].shape == z.shape
         with pytest.raises(KeyError, match="is_init"):
-            planner(TensorDict({"observation_history": history}, [2]))
+            planner(TensorDict({"observation_history": history, "plan_latent": z}, [2]))
         with pytest.raises(ValueError, match="plan_latent"):
             planner(first.clone().set("plan_latent", torch.zeros(2, C + H, OBS + 1)))
 

@@ -120,7 +120,7 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         compile: ``True`` or a dict of ``torch.compile`` keyword arguments: every network call goes through
             ``torch.compile(denoiser)`` (see :meth:`compile_denoiser`); ``False`` (default): eager.
         episode_latent: draw the plan's initial latent ``z [C+H, obs_dim]`` once per episode (where ``is_init`` is
-            set) and reuse it for every plan of that episode, carried in the tensordict under ``latent_key`` (the
+            set, or none is carried yet) and reuse it for every plan of that episode, carried in the tensordict under ``latent_key`` (the
             primer of :meth:`make_env_transforms` declares it), instead of a fresh draw per plan (``False``, the
             paper's): consecutive plans then follow one draw of the model's spread, and with a deterministic sampler
             (Heun, ``S_churn = 0``) each plan is a function of the history and that draw. The consistency sampler's
@@ -557,12 +557,17 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
 
     def _episode_latent(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
         """The episode's latent ``[B, C+H, D]``: the carried one, or ``fresh`` where an episode starts (``is_init``)
-        or none is carried yet."""
-        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
-        is_init = get_entry(tensordict, self.is_init_key, hint=f"episode_latent=True needs it (InitTracker). {hint}")
+        or none is carried yet (a first call). A carried latent without ``is_init`` raises: episodes cannot be told
+        apart."""
         latent = tensordict.get(self.latent_key, default=None)
         if latent is None:
             return fresh
+        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
+        is_init = get_entry(
+            tensordict,
+            self.is_init_key,
+            hint=f"episode_latent=True needs it (InitTracker) with {self.latent_key!r}. {hint}",
+        )
         batch = fresh.shape[0]
         if latent.numel() != fresh.numel() or tuple(latent.shape[-2:]) != tuple(fresh.shape[1:]):
             raise ValueError(
