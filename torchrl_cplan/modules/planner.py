@@ -120,11 +120,11 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         compile: ``True`` or a dict of ``torch.compile`` keyword arguments: every network call goes through
             ``torch.compile(denoiser)`` (see :meth:`compile_denoiser`); ``False`` (default): eager.
         episode_latent: draw the plan's initial latent ``z [C+H, obs_dim]`` once per episode (where ``is_init`` is
-            set, or none is carried yet) and reuse it for every plan of that episode, carried in the tensordict under ``latent_key`` (the
-            primer of :meth:`make_env_transforms` declares it), instead of a fresh draw per plan (``False``, the
-            paper's): consecutive plans then follow one draw of the model's spread, and with a deterministic sampler
-            (Heun, ``S_churn = 0``) each plan is a function of the history and that draw. The consistency sampler's
-            re-noising between steps stays fresh. ``temperature`` scales the latent as usual.
+            set, or none is carried yet) and reuse it for every plan of that episode, carried in the tensordict
+            under ``latent_key`` (the primer of :meth:`make_env_transforms` declares it), instead of a fresh draw
+            per plan (``False``, the paper's): consecutive plans then follow one draw of the model's spread, and with
+            a deterministic sampler (Heun, ``S_churn = 0``) each plan is a function of the history and that draw.
+            The consistency sampler's re-noising between steps stays fresh. ``temperature`` scales the latent.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
             ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
             from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
