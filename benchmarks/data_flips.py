@@ -5,7 +5,8 @@ is out of reach; ``benchmarks/plan_feasibility.py`` measures that in closed loop
 hold of it: for each part of a generated dataset (its ``cplan.parts`` metadata: the medium and the expert policy's
 episodes; the whole dataset for any other), the episodes whose pitch (observation column 1, ``qpos[2]``) passes
 ``--threshold`` degrees at some step, the step where each first does, the share of steps spent past it, and the
-returns of the flipped and the upright episodes (mean and standard error), beside the pitch by episode step.
+returns of the flipped and the upright episodes (mean and standard error), beside the pitch by episode step and the
+share of episodes past the threshold by then.
 
     python benchmarks/data_flips.py --datasets cplan/halfcheetah/medium-expert-v0 \\
         --out benchmarks/results/data_flips.json
@@ -57,6 +58,14 @@ def flips(pitch: torch.Tensor, returns: torch.Tensor, lengths: torch.Tensor, thr
     }
 
 
+def passed_by_step(pitch: torch.Tensor, threshold: float, steps: list[int]) -> list[float]:
+    """The share of episodes (padded pitch ``[E, T]``, radians) past ``threshold`` degrees at or before each step
+    (an episode ended by then counts as it ended)."""
+    past = pitch.abs() > torch.deg2rad(torch.tensor(threshold, dtype=pitch.dtype))
+    passed = past.cumsum(-1) > 0
+    return [float(passed[:, min(k, pitch.shape[-1] - 1)].double().mean()) for k in steps]
+
+
 def analyse(dataset_id: str, threshold: float, steps: list[int]) -> dict:
     """:func:`flips` for each part of ``dataset_id`` (and the whole), and the pitch (degrees) by episode step."""
     from torchrl_cplan.data import load_dataset
@@ -80,10 +89,12 @@ def analyse(dataset_id: str, threshold: float, steps: list[int]) -> dict:
         "parts": {role: flips(pitch[a:b], returns[a:b], lengths[a:b], threshold) for role, a, b in ranges},
         "pitch_by_step": [],
     }
-    for k in steps:
+    for k, share in zip(steps, passed_by_step(pitch, threshold, steps)):
         at = torch.rad2deg(pitch[:, k][inside[:, k]]) if k < T else torch.empty(0)
         mean, std = (float(at.mean()) if at.numel() else None), (float(at.std()) if at.numel() > 1 else None)
-        result["pitch_by_step"].append({"step": k, "states": int(at.numel()), "mean": mean, "std": std})
+        result["pitch_by_step"].append(
+            {"step": k, "states": int(at.numel()), "mean": mean, "std": std, "passed_threshold_share": share}
+        )
     return result
 
 

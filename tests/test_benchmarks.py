@@ -701,6 +701,8 @@ def test_data_flips_against_hand_counts(tmp_path, monkeypatch):
     assert got["return_flipped_mean"] == pytest.approx(2.0) and got["return_upright_mean"] == pytest.approx(15.0)
     assert got["return_flipped_se"] == pytest.approx(math.sqrt(2.0) / math.sqrt(2))  # std 1.414 of [1, 3]
     assert flips(pitch, returns, lengths, 200.0)["flipped_episodes"] == 0
+    # past by step 0: episode 2; by step 2 and after: episodes 0 and 2
+    assert _load("data_flips").passed_by_step(pitch, 90.0, [0, 1, 2, 4, 9]) == [0.25, 0.25, 0.5, 0.5, 0.5]
 
     from torchrl_cplan.data._synthetic import write_synthetic_minari
 
@@ -721,3 +723,4 @@ def test_data_flips_against_hand_counts(tmp_path, monkeypatch):
     (d,) = result["datasets"]
     assert d["all"]["episodes"] == 2 and d["parts"] == {}
     assert [(p["step"], p["states"]) for p in d["pitch_by_step"]] == [(0, 2), (25, 1)]
+    assert all(0 <= p["passed_threshold_share"] <= 1 for p in d["pitch_by_step"])
