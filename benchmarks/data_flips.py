@@ -37,10 +37,15 @@ def mean_se(x: torch.Tensor) -> tuple[float | None, float | None]:
     return float(x.mean()), se
 
 
+def past_threshold(pitch: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Where ``|pitch|`` (radians, ``[E, T]``) is past ``threshold`` degrees; NaN (past an episode's end) is not."""
+    return pitch.abs() > torch.deg2rad(torch.tensor(threshold, dtype=pitch.dtype))
+
+
 def flips(pitch: torch.Tensor, returns: torch.Tensor, lengths: torch.Tensor, threshold: float) -> dict:
     """Flip statistics of episodes given their padded pitch ``[E, T]`` (radians, NaN past each episode's end),
     returns ``[E]`` and lengths ``[E]``."""
-    past = pitch.abs() > torch.deg2rad(torch.tensor(threshold, dtype=pitch.dtype))  # NaN compares False
+    past = past_threshold(pitch, threshold)
     flipped = past.any(-1)
     first = torch.where(past, torch.arange(pitch.shape[-1]), pitch.shape[-1]).amin(-1)[flipped]
     ret_flipped, se_flipped = mean_se(returns[flipped])
@@ -61,8 +66,7 @@ def flips(pitch: torch.Tensor, returns: torch.Tensor, lengths: torch.Tensor, thr
 def passed_by_step(pitch: torch.Tensor, threshold: float, steps: list[int]) -> list[float]:
     """The share of episodes (padded pitch ``[E, T]``, radians) past ``threshold`` degrees at or before each step
     (an episode ended by then counts as it ended)."""
-    past = pitch.abs() > torch.deg2rad(torch.tensor(threshold, dtype=pitch.dtype))
-    passed = past.cumsum(-1) > 0
+    passed = past_threshold(pitch, threshold).cumsum(-1) > 0
     return [float(passed[:, min(k, pitch.shape[-1] - 1)].double().mean()) for k in steps]
 
 

@@ -51,6 +51,10 @@ from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond
 from torchrl_cplan.modules.inverse_dynamics import InverseDynamics
 from torchrl_cplan.modules.sampling import ConsistencyPlanSampler, HeunPlanSampler, inpaint_history
 
+_TRANSFORMS_HINT = (
+    "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
+)
+
 
 def _as_compile_options(value: bool | Mapping[str, Any] | None) -> dict[str, Any] | None:
     """The ``compile`` option as ``torch.compile`` kwargs (``None``: eager); mappings (a hydra config too) are copied
@@ -524,8 +528,7 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
     # ---------------------------------------------------------------- inputs (key and shape checks: no sync)
     def _read_history(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The history as ``[*B, C+1, obs_dim]``, as stored (dtype and device kept); key and shape checked."""
-        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
-        history = get_entry(tensordict, self.history_key, hint=hint)
+        history = get_entry(tensordict, self.history_key, hint=_TRANSFORMS_HINT)
         rows, dim = self.history_length + 1, self.obs_dim
         if history.shape[-1] == rows * dim:
             history = history.reshape(*history.shape[:-1], rows, dim)
@@ -562,11 +565,10 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         latent = tensordict.get(self.latent_key, default=None)
         if latent is None:
             return fresh
-        hint = "Add the planner's transforms to the environment: TransformedEnv(env, planner.make_env_transforms())."
         is_init = get_entry(
             tensordict,
             self.is_init_key,
-            hint=f"episode_latent=True needs it (InitTracker) with {self.latent_key!r}. {hint}",
+            hint=f"episode_latent=True needs it (InitTracker) with {self.latent_key!r}. {_TRANSFORMS_HINT}",
         )
         batch = fresh.shape[0]
         if latent.numel() != fresh.numel() or tuple(latent.shape[-2:]) != tuple(fresh.shape[1:]):
