@@ -3,11 +3,11 @@
 One checkpoint builds each planner (:meth:`torchrl_cplan.TrajectoryPlanner.from_checkpoint`); ``eval.num_envs``
 environments are stepped together (``SerialEnv`` or ``ParallelEnv``), one batched planner call per step, for
 ``eval.episodes`` episodes per seed in ``eval.seeds``. A result reports the normalised score (mean and standard
-deviation over all episodes and seeds), the raw returns, the success rate (mazes: the goal reached at least once)
-and the mean steps to the goal of the episodes that reach it, the median milliseconds per planner call (each
-environment's action latency: one call plans for all of them) and the environment steps per second. Results go
-to ``output`` (JSON) next to a plot of score and ms per action against N for both planners (the paper's Figure 2)
-and, for mazes, the plans of the first episode drawn over the maze.
+deviation over all episodes and seeds), the raw returns, the success rate (mazes only: the goal reached at least
+once; ``None`` elsewhere) and the mean steps to the goal of the episodes that reach it, the median milliseconds per
+planner call (each environment's action latency: one call plans for all of them) and the environment steps per
+second. Results go to ``output`` (JSON) next to a plot of score and ms per action against N for both planners (the
+paper's Figure 2) and, for mazes, the plans of the first episode drawn over the maze.
 
 Examples:
     python examples/evaluate.py checkpoint=runs/distill/X/checkpoint.pt
@@ -142,7 +142,7 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
                     }
     returns, to_goal = np.asarray(returns), np.asarray(to_goal)
     reached = to_goal[~np.isnan(to_goal)]
-    task = checkpoint["dataset"].get("task")
+    task, goal = checkpoint["dataset"].get("task"), bool(checkpoint["dataset"].get("goal_key"))
     references = find_reference_scores(task, checkpoint["dataset"].get("reference_scores"))
     scores = None if references is None else np.asarray(normalized_score(task, returns, references))
     return {
@@ -162,8 +162,9 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
         "returns": returns.tolist(),
-        "success_rate": float(np.mean(successes)),
-        "steps_to_goal_mean": float(reached.mean()) if reached.size else None,
+        # a goal (a maze's sparse reward) only: any positive reward is no success on a locomotion task
+        "success_rate": float(np.mean(successes)) if goal else None,
+        "steps_to_goal_mean": float(reached.mean()) if goal and reached.size else None,
         "ms_per_action_median": 1000.0 * statistics.median(policy.times),
         "num_envs": num_envs,
         "env_steps_per_second": env_steps / max(env_time, 1e-9),
@@ -286,7 +287,7 @@ def run(cfg: DictConfig) -> dict:
             {
                 **scored,
                 f"{prefix}/return": result["return_mean"],
-                f"{prefix}/success_rate": result["success_rate"],
+                **({} if result["success_rate"] is None else {f"{prefix}/success_rate": result["success_rate"]}),
                 ("time" if not cfg.eval.compare else f"time/{method}") + "/ms_per_action": result[
                     "ms_per_action_median"
                 ],

@@ -68,6 +68,8 @@ def train(cfg: DictConfig) -> str:
         normalizer=normalizer,
         generator=generator,
         device=ctx.device,
+        start_steps=rb_cfg.get("start_steps", 0),
+        start_share=rb_cfg.get("start_share", 0.0),
     )
     transitions = data.transitions(batch_size=batch_size, normalizer=normalizer, device=ctx.device, generator=generator)
 

@@ -254,7 +254,10 @@ class TestEvaluate:
         for r in rows.values():
             assert r["episodes"] == 2 and len(r["returns"]) == 2 and r["ms_per_action_median"] > 0
             assert r["env_steps_per_second"] > 0
-            assert "steps_to_goal_mean" in r and 0 <= r["success_rate"] <= 1
+            if summary["goal_conditioned"]:
+                assert "steps_to_goal_mean" in r and 0 <= r["success_rate"] <= 1
+            else:  # no goal: a positive reward is no success
+                assert r["success_rate"] is None and r["steps_to_goal_mean"] is None
             assert r["return_condition"] == "reduce" and r["temperature"] == 0.5 and r["episode_latent"] is True
         assert ("to goal" in proc.stdout) == summary["goal_conditioned"]  # the maze columns for goal-conditioned data
         assert rows[("dd", 2)]["network_calls_per_action"] == 3
@@ -706,6 +709,7 @@ def test_a_task_of_the_users_own(tmp_path):
         summary = json.loads((run_dir / "results.json").read_text())
         (result,) = summary["results"]
         assert len(result["returns"]) == 2 and result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
+        assert result["success_rate"] is None  # a reward of +1 per step is no goal reached
         if checkpoint == unknown:
             assert result["normalized_score_mean"] is None and result["reference_scores"] is None
             assert f"no reference scores are known for task {dataset_id!r}" in summary["scores"]  # named by its data

@@ -331,6 +331,12 @@ class TestTrajectoryPlanner:
             planner(TensorDict({"observation_history": history, "plan_latent": z}, [2]))
         with pytest.raises(ValueError, match="plan_latent"):
             planner(first.clone().set("plan_latent", torch.zeros(2, C + H, OBS + 1)))
+        # a deterministic call (zero latent, no noise) passes the episode's latent through unchanged
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            assert torch.equal(planner(carried.clone())["plan_latent"], z)
+            assert not planner(start.clone())["plan_latent"].any()  # none carried yet: the zero latent it used
 
     @pytest.mark.parametrize("layout", ["serial", "parallel-per-worker"])
     def test_episode_latent_rollout_with_partial_resets(self, layout):

@@ -117,6 +117,42 @@ class TestWindows:
             assert torch.equal(batch["observation"][b], torch.from_numpy(rows))
             assert batch["mask"][b].tolist() == mask.tolist()
 
+    def test_start_share_oversamples_episode_starts(self, dataset):
+        data, episodes = dataset
+        start_steps, batch_size = 10, 2000
+        rb = make_window_buffer(
+            data,
+            history_length=C,
+            horizon=H,
+            batch_size=batch_size,
+            normalizer=Normalizer.identity(3),
+            generator=torch.Generator().manual_seed(2),
+            start_steps=start_steps,
+            start_share=0.25,
+        )
+        batch, info = rb.sample(return_info=True)
+        k = info["index"][:, C].contiguous()
+        episode = torch.searchsorted(data.episodes["start"], k, right=True) - 1
+        step = k - data.episodes["start"][episode]
+        # the first round(B * share) centres are episode starts, uniform over every episode's first 10 steps
+        assert bool((step[:500] < start_steps).all())
+        early = [min(length, start_steps) for length in LENGTHS]  # 10, 4, 10, 1, 10 start rows
+        counts = torch.bincount(episode[:500], minlength=len(LENGTHS)).double()
+        expected = 500 * torch.tensor(early, dtype=torch.double) / sum(early)
+        assert bool(((counts - expected).abs() < 4 * expected.sqrt() + 1).all()), (counts, expected)
+        # the rest stay uniform over all steps: starts at about their share of the data (35 of 3005 rows)
+        assert int((step[500:] < start_steps).sum()) < 1500 * 4 * 35 / 3005
+        # and each window still follows the convention (a start pads its history with s_0)
+        for b in range(0, 500, 50):
+            rows, mask = reference_window(episodes[int(episode[b])].observations, int(step[b]))
+            assert torch.equal(batch["observation"][b], torch.from_numpy(rows))
+            assert batch["mask"][b].tolist() == mask.tolist()
+
+    @pytest.mark.parametrize("start_steps, start_share", [(0, 0.5), (10, 0.0), (10, 1.5), (-1, 0.0)])
+    def test_start_share_rejects_bad_values(self, dataset, start_steps, start_share):
+        with pytest.raises(ValueError, match="start_share"):
+            make_window_buffer(dataset[0], start_steps=start_steps, start_share=start_share)
+
     @pytest.mark.parametrize("truncation", ["bootstrap", "ignore"])
     def test_return_to_go_against_loop(self, dataset, truncation):
         data, episodes = dataset

@@ -21,6 +21,8 @@ dataset:
 
 replay_buffer:            # windows of the teacher's C, H, discount and normaliser (from its checkpoint)
   batch_size: 256
+  start_steps: null        # null: as the teacher was trained (its replay_buffer.start_steps / start_share)
+  start_share: null
 
 loss:                     # Algorithm 1
   num_scales: 40                  # N of the Karras grid (eq. 2)

@@ -36,6 +36,8 @@ replay_buffer:        # trajectory windows [B, C + H, D] and (s, a, s') transiti
   gamma: 0.99           # return-to-go discount
   truncation: bootstrap # tails of truncated episodes: bootstrap | ignore
   normalizer: gaussian  # gaussian | minmax
+  start_steps: 0        # with start_share: oversample windows centred on each episode's first start_steps steps
+  start_share: 0.0      # the share of each batch drawn there (0.0: uniform over all steps, the paper's)
 
 loss:                 # eq. 4: EDM denoising loss (classifier-free dropout p) + inverse dynamics loss
   p_uncond: 0.25

@@ -93,16 +93,44 @@ class WindowSampler(StepSampler):
         last (Tensor): ``[N]`` last step row of each step's episode.
         history_length (int): ``C``.
         horizon (int): ``H``.
+        start_steps (int, optional): the episode steps ``0 .. start_steps - 1`` that ``start_share`` oversamples.
+            Defaults to 0 (uniform over all steps).
+        start_share (float, optional): the share ``round(B * start_share)`` of each batch whose centres are drawn
+            uniformly among the first ``start_steps`` steps of every episode; the rest stay uniform over all steps.
+            Defaults to 0.0.
 
     The index it returns is ``clamp(k + arange(-C, H), first[k], last[k])``, shape ``[B, C + H]``.
     """
 
-    def __init__(self, first: torch.Tensor, last: torch.Tensor, history_length: int, horizon: int) -> None:
+    def __init__(
+        self,
+        first: torch.Tensor,
+        last: torch.Tensor,
+        history_length: int,
+        horizon: int,
+        start_steps: int = 0,
+        start_share: float = 0.0,
+    ) -> None:
         super().__init__(first.shape[0])
         self.first, self.last = first, last
         if history_length < 0 or horizon < 1:
             raise ValueError(f"Need history_length >= 0 and horizon >= 1; found {history_length}, {horizon}.")
+        if not 0.0 <= start_share <= 1.0 or start_steps < 0 or (start_share > 0) != (start_steps > 0):
+            raise ValueError(
+                f"start_share must be in [0, 1] and start_steps >= 0, both zero or both positive; found "
+                f"start_steps={start_steps}, start_share={start_share}."
+            )
         self.offsets = torch.arange(-history_length, horizon)
+        self.start_share = float(start_share)
+        self.start_rows = torch.nonzero(torch.arange(self.num_steps) - first < start_steps).squeeze(-1)
+
+    def _draw(self, batch_size: int) -> torch.Tensor:
+        num_start = round(batch_size * self.start_share)
+        k = super()._draw(batch_size - num_start)
+        if num_start == 0:
+            return k
+        pick = torch.randint(self.start_rows.numel(), (num_start,), generator=self._rng)
+        return torch.cat([self.start_rows[pick], k])
 
     def window_rows(self, k: torch.Tensor) -> torch.Tensor:
         """Step rows ``[B, C + H]`` of the windows centred on the step rows ``k`` ``[B]``."""
@@ -238,6 +266,8 @@ def make_window_buffer(
     current_keys: Sequence[str] = (),
     device: torch.device | str | None = None,
     generator: torch.Generator | None = None,
+    start_steps: int = 0,
+    start_share: float = 0.0,
 ) -> ReplayBuffer:
     """A TorchRL replay buffer of trajectory windows (convention in the module docstring).
 
@@ -252,6 +282,9 @@ def make_window_buffer(
         current_keys (sequence of str, optional): extra step keys copied from the current row (e.g. goals).
         device (torch.device or str, optional): device of the sampled batches. Defaults to CPU.
         generator (torch.Generator, optional): makes sampling reproducible.
+        start_steps (int, optional): with ``start_share``, oversample windows centred on the first ``start_steps``
+            steps of each episode (:class:`WindowSampler`). Defaults to 0.
+        start_share (float, optional): the share of each batch drawn there. Defaults to 0.0 (uniform).
 
     Returns:
         ReplayBuffer: ``sample()`` gives a TensorDict ``[B]`` with ``"observation"`` ``[B, C + H, D]``, ``"mask"``
@@ -282,7 +315,7 @@ def make_window_buffer(
         },
         batch_size=steps.batch_size,
     )
-    sampler = WindowSampler(*_bounds(data), history_length, horizon)
+    sampler = WindowSampler(*_bounds(data), history_length, horizon, start_steps, start_share)
     transform = WindowTransform(normalizer, history_length, current_keys, device)
     rb = _buffer(td, sampler, transform, batch_size, generator)
     rb.normalizer, rb.return_stats = normalizer, stats

@@ -129,6 +129,7 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             per plan (``False``, the paper's): consecutive plans then follow one draw of the model's spread, and with
             a deterministic sampler (Heun, ``S_churn = 0``) each plan is a function of the history and that draw.
             The consistency sampler's re-noising between steps stays fresh. ``temperature`` scales the latent.
+            A deterministic call (below) plans from the zero latent and passes the carried one through unchanged.
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
             ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
             from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
@@ -641,7 +642,10 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         action = self._clamp(action)
         tensordict.set(self.action_key, action.reshape(*batch_shape, *action.shape[1:]))
         if self.episode_latent:
-            tensordict.set(self.latent_key, noise.reshape(*batch_shape, length, self.obs_dim))
+            # a deterministic call passes the episode's latent through, so a stochastic episode keeps it
+            carried = tensordict.get(self.latent_key, default=None) if deterministic else None
+            latent = noise.reshape(*batch_shape, length, self.obs_dim) if carried is None else carried
+            tensordict.set(self.latent_key, latent)
         if self.return_plan:
             plan_env = self.normalizer.unnormalize(plan[:, self.history_length :])
             tensordict.set(self.plan_key, plan_env.reshape(*batch_shape, self.horizon, self.obs_dim))
