@@ -387,10 +387,12 @@ def plot(result: dict, path: Path) -> None:
 
     fig, (ax_v, ax_e, ax_p) = plt.subplots(1, 3, figsize=(16, 3.8))
     names = [f"{e['planner'].upper()} N={e['steps']}" for e in result["planners"]]
+    stems = [Path(e["checkpoint"]).stem for e in result["planners"]]
     for k, entry in enumerate(result["planners"]):
         label, color = names[k], f"C{k}"
-        if names.count(label) > 1:  # the same planner from two checkpoints: name the file
-            label = f"{label} ({Path(entry['checkpoint']).stem})"
+        if names.count(label) > 1:  # the same planner from two checkpoints: name the file (and its folder)
+            ckpt = Path(entry["checkpoint"])
+            label = f"{label} ({ckpt.stem if stems.count(ckpt.stem) == 1 else f'{ckpt.parent.name}/{ckpt.stem}'})"
         ax_v.plot(entry["rollout_planned_forward_velocity"], ls="--", color=color, label=f"{label} planned")
         ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
         ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)
