@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import gc
+import warnings
 
 import hydra
 import torch
@@ -57,6 +58,16 @@ def train(cfg: DictConfig) -> str:
         normalizer = data.fit_normalizer(cfg.replay_buffer.normalizer)
 
     rb_cfg = cfg.replay_buffer
+    start = {"start_steps": rb_cfg.get("start_steps", 0), "start_share": rb_cfg.get("start_share", 0.0)}
+    if resume is not None:  # a sampling option, not the network: a change is allowed, but said
+        saved = resume.get("config", {}).get("replay_buffer", {})
+        before = {"start_steps": saved.get("start_steps", 0), "start_share": saved.get("start_share", 0.0)}
+        if before != start:
+            warnings.warn(
+                f"checkpoint.resume: replay_buffer start_steps / start_share change from {before} (in "
+                f"{cfg.checkpoint.path!r}) to {start}: the windows are sampled differently from here on.",
+                stacklevel=1,
+            )
     batch_size = utils.per_rank_batch(rb_cfg.batch_size, ctx)
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
     windows = data.windows(
@@ -68,8 +79,7 @@ def train(cfg: DictConfig) -> str:
         normalizer=normalizer,
         generator=generator,
         device=ctx.device,
-        start_steps=rb_cfg.get("start_steps", 0),
-        start_share=rb_cfg.get("start_share", 0.0),
+        **start,
     )
     transitions = data.transitions(batch_size=batch_size, normalizer=normalizer, device=ctx.device, generator=generator)
 

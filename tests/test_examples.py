@@ -395,6 +395,35 @@ class TestResume:
             assert torch.equal(value, b["training"]["loss"][key]), key
         assert all(torch.equal(v, b["student"][k]) for k, v in a["student"].items())
 
+    def test_start_oversampling_resume_warns_and_distill_inherits(self, datasets, tmp_path, monkeypatch):
+        """replay_buffer.start_steps / start_share: a resume that changes them says so; the student's windows take
+        the teacher's unless given."""
+        import distill
+        import train_teacher
+
+        from torchrl_cplan.data import OfflineDataset
+
+        base = [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", f"run_dir={tmp_path}/t"]
+        start = ["replay_buffer.start_steps=5", "replay_buffer.start_share=0.5"]
+        train_teacher.train(compose("train_teacher", [*base, *start, "train.steps=2"]))
+        with pytest.warns(UserWarning, match="start_steps / start_share change"):
+            train_teacher.train(compose("train_teacher", [*base, "train.steps=3", "checkpoint.resume=true"]))
+        with pytest.warns(UserWarning, match="from {'start_steps': 0, 'start_share': 0.0}"):  # and back again
+            train_teacher.train(compose("train_teacher", [*base, *start, "train.steps=4", "checkpoint.resume=true"]))
+        seen = []
+        original = OfflineDataset.checkpoint_windows
+
+        def spy(self, checkpoint, **kwargs):
+            seen.append({k: kwargs[k] for k in ("start_steps", "start_share")})
+            return original(self, checkpoint, **kwargs)
+
+        monkeypatch.setattr(OfflineDataset, "checkpoint_windows", spy)
+        common = [f"teacher_checkpoint={tmp_path}/t/checkpoint.pt", *COMMON, "logger=none", "train.steps=1"]
+        common += ["replay_buffer.batch_size=8", "loss.num_scales=8"]
+        distill.train(compose("distill", [*common, f"run_dir={tmp_path}/d1"]))
+        distill.train(compose("distill", [*common, f"run_dir={tmp_path}/d2", "replay_buffer.start_share=0.25"]))
+        assert seen == [{"start_steps": 5, "start_share": 0.5}, {"start_steps": 5, "start_share": 0.25}]
+
     def test_resume_without_checkpoint_fails(self, datasets, tmp_path):
         import train_teacher
 
