@@ -122,7 +122,8 @@ class WindowSampler(StepSampler):
             )
         self.offsets = torch.arange(-history_length, horizon)
         self.start_share = float(start_share)
-        self.start_rows = torch.nonzero(torch.arange(self.num_steps) - first < start_steps).squeeze(-1)
+        steps = torch.arange(self.num_steps) - first if start_steps else torch.zeros(0, dtype=torch.long)
+        self.start_rows = torch.nonzero(steps < start_steps).squeeze(-1)  # [M] the rows of every episode's start
 
     def _draw(self, batch_size: int) -> torch.Tensor:
         num_start = round(batch_size * self.start_share)
