@@ -392,7 +392,8 @@ def plot(result: dict, path: Path) -> None:
         label, color = names[k], f"C{k}"
         if names.count(label) > 1:  # the same planner from two checkpoints: name the file (and its folder)
             ckpt = Path(entry["checkpoint"])
-            label = f"{label} ({ckpt.stem if stems.count(ckpt.stem) == 1 else f'{ckpt.parent.name}/{ckpt.stem}'})"
+            name = ckpt.stem if stems.count(ckpt.stem) == 1 else f"{ckpt.parent.name}/{ckpt.stem}"
+            label = f"{label} ({name})"
         ax_v.plot(entry["rollout_planned_forward_velocity"], ls="--", color=color, label=f"{label} planned")
         ax_v.plot(entry["rollout_reached_forward_velocity"], color=color, label=f"{label} reached")
         ax_e.plot(entry["rollout_plan_nmse_per_step"], color=color, label=label)

@@ -57,9 +57,7 @@ def train(cfg: DictConfig) -> str:
 
     generator = torch.Generator().manual_seed(cfg.seed + 7919 * ctx.rank)
     batch_size = utils.per_rank_batch(cfg.replay_buffer.batch_size, ctx)
-    teacher_rb = teacher_cfg.get("replay_buffer", {})
-    start = {key: cfg.replay_buffer.get(key) for key in ("start_steps", "start_share")}
-    start = {key: teacher_rb.get(key, 0) if value is None else value for key, value in start.items()}
+    start = utils.start_options(cfg.replay_buffer, utils.start_options(teacher_cfg.get("replay_buffer", {})))
     windows = data.checkpoint_windows(source, batch_size=batch_size, generator=generator, device=ctx.device, **start)
 
     teacher = build_teacher(model)

@@ -58,10 +58,9 @@ def train(cfg: DictConfig) -> str:
         normalizer = data.fit_normalizer(cfg.replay_buffer.normalizer)
 
     rb_cfg = cfg.replay_buffer
-    start = {"start_steps": rb_cfg.get("start_steps", 0), "start_share": rb_cfg.get("start_share", 0.0)}
+    start = utils.start_options(rb_cfg)
     if resume is not None:  # a sampling option, not the network: a change is allowed, but said
-        saved = resume.get("config", {}).get("replay_buffer", {})
-        before = {"start_steps": saved.get("start_steps", 0), "start_share": saved.get("start_share", 0.0)}
+        before = utils.start_options(resume.get("config", {}).get("replay_buffer", {}))
         if before != start:
             warnings.warn(
                 f"checkpoint.resume: replay_buffer start_steps / start_share change from {before} (in "

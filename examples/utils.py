@@ -116,6 +116,14 @@ def _as_list(value):
     return None if value is None else [float(v) for v in value]
 
 
+def start_options(replay_buffer: Mapping, default: Mapping | None = None) -> dict:
+    """``replay_buffer.start_steps`` / ``start_share`` (oversampled episode starts; 0 and 0.0 when absent). Values
+    that are ``None`` (a student's "as its teacher") come from ``default``."""
+    default = {"start_steps": 0, "start_share": 0.0} if default is None else default
+    values = {key: replay_buffer.get(key) for key in ("start_steps", "start_share")}
+    return {key: default[key] if value is None else value for key, value in values.items()}
+
+
 def per_rank_batch(batch_size: int, ctx: DistributedContext) -> int:
     """The global batch split over the ranks (it must divide evenly)."""
     if batch_size % ctx.world_size:

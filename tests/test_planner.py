@@ -337,6 +337,7 @@ class TestTrajectoryPlanner:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             assert torch.equal(planner(carried.clone())["plan_latent"], z)
             assert not planner(start.clone())["plan_latent"].any()  # none carried yet: the zero latent it used
+            assert not planner(first.clone())["plan_latent"].any()  # an episode starts (is_init): its zero latent
 
     @pytest.mark.parametrize("layout", ["serial", "parallel-per-worker"])
     def test_episode_latent_rollout_with_partial_resets(self, layout):

@@ -129,7 +129,8 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             per plan (``False``, the paper's): consecutive plans then follow one draw of the model's spread, and with
             a deterministic sampler (Heun, ``S_churn = 0``) each plan is a function of the history and that draw.
             The consistency sampler's re-noising between steps stays fresh. ``temperature`` scales the latent.
-            A deterministic call (below) plans from the zero latent and passes the carried one through unchanged.
+            A deterministic call (below) plans from the zero latent and keeps the carried one (a zero one where an
+            episode starts under it).
         seed: seed of the planner's own ``torch.Generator`` (all its noise comes from it). Under
             ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the planner draws no noise at all: the plan starts
             from a zero latent and nothing is injected between steps (TorchRL's ``DiffusionActor`` convention), so
@@ -620,8 +621,10 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
             if deterministic
             else torch.randn(shape, generator=generator, device=self.device)
         )
-        if self.episode_latent and not deterministic:
-            noise = self._episode_latent(tensordict, noise)
+        # the episode's latent (validated, redrawn where is_init); a deterministic call plans from zeros and keeps it
+        latent = self._episode_latent(tensordict, noise) if self.episode_latent else noise
+        if not deterministic:
+            noise = latent
         denoiser = self._network()
         if self.compiled and self.device.type == "cuda":
             torch.compiler.cudagraph_mark_step_begin()  # a new plan: CUDA graphs may reuse the last plan's buffers
@@ -642,10 +645,7 @@ class TrajectoryPlanner(ValidateArgs, TensorDictModuleBase):
         action = self._clamp(action)
         tensordict.set(self.action_key, action.reshape(*batch_shape, *action.shape[1:]))
         if self.episode_latent:
-            # a deterministic call passes the episode's latent through, so a stochastic episode keeps it
-            carried = tensordict.get(self.latent_key, default=None) if deterministic else None
-            latent = noise.reshape(*batch_shape, length, self.obs_dim) if carried is None else carried
-            tensordict.set(self.latent_key, latent)
+            tensordict.set(self.latent_key, latent.reshape(*batch_shape, length, self.obs_dim))
         if self.return_plan:
             plan_env = self.normalizer.unnormalize(plan[:, self.history_length :])
             tensordict.set(self.plan_key, plan_env.reshape(*batch_shape, self.horizon, self.obs_dim))
