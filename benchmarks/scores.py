@@ -6,8 +6,9 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 2. the teacher with the cpu preset (or ``--preset long``), in chunks of ``--eval-every`` steps up to
    ``--teacher-steps``; each chunk's checkpoint is kept and scored (Decision Diffuser N = 20, ``--curve-episodes``
    episodes on ``--curve-seed``): the score against training steps and wall time. With ``--until-plateau`` the
-   stage stops at the first chunk whose score rose by no more than the standard error of the rise (the step count
-   is then a cap), and so does step 3;
+   stage stops at the first chunk whose score rose by no more than the standard error of the rise and whose
+   training denoising error (the csv log's, over the chunk's last 1,000 steps) fell by no more than its own (the
+   step count is then a cap), and step 3 at the first chunk whose score did not rise;
 3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
    default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
    the consistency planner at N = 2 on ``--student-curve-episodes`` episodes;
@@ -179,13 +180,35 @@ def select_guidance(
 
 def plateaued(curve: list[dict]) -> bool:
     """The stopping rule of ``--until-plateau``: the last scored chunk rose over the one before it by no more than
-    the standard error of their difference (each point's ``std / sqrt(episodes)``, episodes independent)."""
+    the standard error of their difference (each point's ``std / sqrt(episodes)``, episodes independent) and, where
+    both points carry the training fit (:func:`training_fit`), its denoising error fell by no more than the standard
+    error of that difference: a flat score over a network that still fits better is not a plateau."""
     points = [c for c in curve if "normalized_score_mean" in c]
     if len(points) < 2:
         return False
     a, b = points[-2:]
     se = math.sqrt(sum(p["normalized_score_std"] ** 2 / p["episodes"] for p in (a, b)))
-    return b["normalized_score_mean"] - a["normalized_score_mean"] <= se
+    if b["normalized_score_mean"] - a["normalized_score_mean"] > se:
+        return False
+    if all("denoising_mse" in p for p in (a, b)):
+        fit_se = math.hypot(a["denoising_mse_se"], b["denoising_mse_se"])
+        return a["denoising_mse"] - b["denoising_mse"] <= fit_se
+    return True
+
+
+def training_fit(run_dir: Path, step: int, window: int, stage: str = "teacher") -> dict:
+    """The fit a run's csv log records at ``step``: the mean and standard error of ``train/denoising_mse`` (the
+    unweighted EDM error, raw weights, one training batch per logged row) over the rows in ``(step - window, step]``;
+    ``{}`` where fewer than two rows are there (another logger)."""
+    from torchrl_cplan.training import read_csv_scalar
+
+    logged = read_csv_scalar(str(run_dir / "logs" / stage), "train/denoising_mse")
+    rows = [value for k, value in logged if step - window < k <= step]
+    if len(rows) < 2:
+        return {}
+    mean = sum(rows) / len(rows)
+    se = math.sqrt(sum((v - mean) ** 2 for v in rows) / (len(rows) - 1) / len(rows))
+    return {"denoising_mse": mean, "denoising_mse_se": se, "denoising_mse_rows": len(rows)}
 
 
 def train_in_chunks(
@@ -199,11 +222,13 @@ def train_in_chunks(
     episodes: int,
     log: Path,
     until_plateau: bool = False,
+    fit=None,
 ) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
     ``episodes`` episodes (a point scored on another count is scored again). With ``until_plateau``, stop after
-    the first chunk that :func:`plateaued` (``total`` is then the cap).
+    the first chunk that :func:`plateaued` (``total`` is then the cap). ``fit(k) -> dict``, where given, adds the
+    run's training fit at step ``k`` to its point (:func:`training_fit`), which the rule then reads too.
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
@@ -230,6 +255,8 @@ def train_in_chunks(
             curve.append(point)
         if point.get("episodes") != episodes:
             point.update(score(kept, target))
+        if fit is not None and "denoising_mse" not in point:
+            point.update(fit(target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
         done_curve = [c for c in curve if c["step"] <= target and c["step"] % every == 0]
@@ -354,6 +381,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.curve_episodes,
         log,
         args.until_plateau,
+        fit=lambda k: training_fit(teacher.parent, k, min(1000, args.eval_every)),
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"

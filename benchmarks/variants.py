@@ -1,22 +1,28 @@
-"""A table of distillation variants from their evaluations: one script, not a hand-assembled file.
+"""A table of training variants from their evaluations: one script, not a hand-assembled file.
 
-Each ``--variant LABEL RESULTS CHECKPOINT`` names an ``examples/evaluate.py`` results file of a student and the
-student's checkpoint (given explicitly: a run folder may have been moved since it was evaluated, so the path the
-results file records may hold another student now); the script reads the consistency-planner rows and, from the
-checkpoint, the distillation's settings (distance, weighting, learning rate, steps, teacher). ``--teacher-eval``
-adds the Decision Diffuser rows of one evaluation as the reference. Every variant must be scored on the same
-episodes (evaluation seeds and count), or the script stops.
+Each ``--variant LABEL RESULTS CHECKPOINT`` names an ``examples/evaluate.py`` results file and the checkpoint it
+scored (given explicitly: a run folder may have been moved since it was evaluated, so the path the results file
+records may hold another run now). For a student the script reads the consistency-planner rows and, from the
+checkpoint, the distillation's settings (distance, weighting, learning rate, steps, teacher); for a teacher the
+Decision Diffuser rows and the teacher's settings (steps, learning rate and its schedule, EMA, batch, seed).
+``--teacher-eval`` adds the Decision Diffuser rows of one evaluation as the students' reference. Every variant must
+be of one stage and scored on the same episodes (evaluation seeds and count), or the script stops; each row after
+the first variant's carries its difference to that variant's row of the same planner and N, with the standard
+error of independent episodes.
 
     python benchmarks/variants.py --teacher-eval runs/scores/hopper-medium-expert/seed0/eval_dd_step9000/results.json \\
         --variant "l2, lr 3e-4" runs/scores_l2/.../eval_cp_step2000/results.json runs/scores_l2/.../step2000.pt \\
         --variant "pseudo-Huber, lr 1e-4" runs/probe/lr1e-4_eval2000/results.json runs/probe/lr1e-4/step2000.pt \\
         --out benchmarks/results/distillation_variants.json
+    python benchmarks/variants.py --variant "constant lr" runs/a_eval/results.json runs/a/step10000.pt \\
+        --variant "cosine lr" runs/b_eval/results.json runs/b/step10000.pt --out benchmarks/results/teacher_lr.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -37,22 +43,45 @@ def read_results(path: str | Path) -> dict:
     return summary
 
 
-def distillation_settings(checkpoint: str | Path, summary: dict) -> dict:
-    """What the student's checkpoint says about how it was distilled (checked against the evaluation's record)."""
+def training_settings(checkpoint: str | Path, summary: dict) -> dict:
+    """What the checkpoint says about how it was trained (its step checked against the evaluation's record):
+    :func:`distillation_settings` for a student, :func:`teacher_settings` for a teacher, with ``stage``."""
     from torchrl_cplan.checkpoint import load_checkpoint
 
     payload = load_checkpoint(checkpoint, require=("config", "training"))
-    cfg = payload["config"]
-    if payload["training"].get("stage") != "distill":
-        raise ValueError(f"{checkpoint} was written by the {payload['training'].get('stage')!r} stage, not distill")
+    stage = payload["training"].get("stage")
+    if stage not in ("teacher", "distill"):
+        raise ValueError(f"{checkpoint} was written by the {stage!r} stage, not teacher or distill")
     recorded = (summary.get("checkpoint_training") or {}).get("step")
     if recorded is not None and recorded != payload["training"]["step"]:
         raise ValueError(
             f"{checkpoint} is at step {payload['training']['step']}, but the evaluation scored a "
             f"checkpoint at step {recorded} ({summary['checkpoint']})"
         )
+    read = distillation_settings if stage == "distill" else teacher_settings
+    return {"stage": stage, **read(payload["config"], int(payload["training"]["step"]))}
+
+
+def teacher_settings(cfg: dict, step: int) -> dict:
+    """A teacher's training settings from its checkpoint's config."""
+    optim, buffer = cfg["optim"], cfg["replay_buffer"]
     return {
-        "distill_steps": int(payload["training"]["step"]),
+        "teacher_steps": step,
+        "lr": float(optim["lr"]),
+        "decay_steps": optim.get("decay_steps"),
+        "min_lr": float(optim.get("min_lr", 0.0)),
+        "ema_decay": float(optim["ema_decay"]),
+        "batch_size": int(buffer["batch_size"]),
+        "horizon": int(buffer["horizon"]),
+        "sigma_data": float(cfg["network"]["sigma_data"]),
+        "seed": cfg.get("seed"),
+    }
+
+
+def distillation_settings(cfg: dict, step: int) -> dict:
+    """A student's distillation settings from its checkpoint's config."""
+    return {
+        "distill_steps": step,
         "distance": cfg["loss"].get("distance", "l2"),
         "weighting": cfg["loss"].get("weighting", "uniform"),
         "lr": float(cfg["optim"]["lr"]),
@@ -85,13 +114,16 @@ def rows(summary: dict, method: str) -> list[dict]:
 
 
 def collect(variants: list[tuple[str, str, str]], teacher_eval: str | None) -> dict:
-    entries, episodes = [], set()
+    entries, episodes, stages = [], set(), set()
     for label, path, checkpoint in variants:
         summary = read_results(path)
-        settings = distillation_settings(checkpoint, summary)
-        found = rows(summary, "cp")
+        settings = training_settings(checkpoint, summary)
+        stages.add(settings["stage"])
+        method = "cp" if settings["stage"] == "distill" else "dd"
+        found = rows(summary, method)
         if not found:
-            raise ValueError(f"--variant {label!r}: {path} holds no consistency-planner rows")
+            planner = {"cp": "consistency", "dd": "Decision Diffuser"}[method]
+            raise ValueError(f"--variant {label!r}: {path} holds no {planner} rows")
         for r in found:
             episodes.add((r["episodes"], tuple(r["seeds"])))
             entries.append(
@@ -110,8 +142,19 @@ def collect(variants: list[tuple[str, str, str]], teacher_eval: str | None) -> d
         episodes |= {(r["episodes"], tuple(r["seeds"])) for r in reference}
     if len(episodes) > 1:
         raise ValueError(f"the evaluations were not run on the same episodes (episodes, seeds): {sorted(episodes)}")
-    teachers = sorted({e["teacher_checkpoint"] for e in entries})
+    if len(stages) > 1:
+        raise ValueError("the variants mix teachers and students: compare one stage at a time")
+    if teacher_eval is not None and stages != {"distill"}:
+        raise ValueError("--teacher-eval is the students' reference; these variants are teachers")
+    first = {(e["planner"], e["steps"]): e for e in entries if e["variant"] == variants[0][0]}
+    for e in entries:
+        ref = first.get((e["planner"], e["steps"]))
+        if ref is not None and e is not ref:
+            e["minus_first"] = e["normalized_score_mean"] - ref["normalized_score_mean"]
+            e["minus_first_stderr"] = math.hypot(e["normalized_score_stderr"], ref["normalized_score_stderr"])
+    teachers = sorted({e.get("teacher_checkpoint", e["checkpoint"]) for e in entries})
     return {
+        "stage": stages.pop(),
         "teachers": teachers,
         "seeds": sorted({s for e in entries for s in e["seeds"]}),
         "entries": entries,
@@ -127,7 +170,7 @@ def main(argv=None) -> dict:
         action="append",
         metavar=("LABEL", "RESULTS", "CHECKPOINT"),
         required=True,
-        help="a label, the evaluate.py results.json of a student, its checkpoint (repeat)",
+        help="a label, the evaluate.py results.json of a student or a teacher, its checkpoint (repeat)",
     )
     parser.add_argument("--teacher-eval", default=None, help="an evaluate.py results.json with the teacher's DD rows")
     parser.add_argument("--note", default="", help="a sentence stored with the table")
@@ -136,9 +179,12 @@ def main(argv=None) -> dict:
     payload = header("cpu", **collect(args.variant, args.teacher_eval), note=args.note)
     write_json(args.out, payload)
     for e in payload["entries"]:
+        steps = e.get("distill_steps", e.get("teacher_steps"))
+        planner = "CP" if e["planner"] == "consistency" else "DD"
+        diff = f", {e['minus_first']:+.1f} ± {e['minus_first_stderr']:.1f}" if "minus_first" in e else ""
         print(
-            f"{e['variant']:60s} {e['distill_steps']:6d} CP N={e['steps']}: "
-            f"{e['normalized_score_mean']:5.1f} ± {e['normalized_score_stderr']:4.1f} (s.e.)"
+            f"{e['variant']:60s} {steps:6d} {planner} N={e['steps']}: "
+            f"{e['normalized_score_mean']:5.1f} ± {e['normalized_score_stderr']:4.1f} (s.e.){diff}"
         )
     return payload
 

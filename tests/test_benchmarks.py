@@ -1,6 +1,7 @@
 """The benchmark scripts run and write results files with the fields the README quotes (tiny settings)."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -375,6 +376,31 @@ def test_plateau_rule_against_its_standard_error():
     assert scores.plateaued([point(10, 1), point(90, 1), point(90.2, 1)])  # only the last two count
     assert not scores.plateaued([point(50, 10), {"step": 1}])  # an unscored point is not a measurement
 
+    # with the training fit: a flat score over a denoising error still falling beyond its s.e. (hypot(3, 4) = 5)
+    def fitted(mean, mse, se):
+        return {**point(mean, 10), "denoising_mse": mse, "denoising_mse_se": se}
+
+    assert not scores.plateaued([fitted(50, 120.0, 3.0), fitted(50, 114.9, 4.0)])  # fell by 5.1 > 5
+    assert scores.plateaued([fitted(50, 120.0, 3.0), fitted(50, 115.0, 4.0)])  # fell by 5, within its s.e.
+    assert scores.plateaued([fitted(50, 120.0, 3.0), fitted(50, 130.0, 4.0)])  # rose
+    assert not scores.plateaued([fitted(50, 120.0, 3.0), fitted(53, 120.0, 4.0)])  # the score rule first
+    assert scores.plateaued([point(50, 10), fitted(50, 10.0, 1.0)])  # one point without the fit: the score decides
+
+
+def test_training_fit_reads_the_chunks_last_rows(tmp_path):
+    from torchrl_cplan.training import make_logger
+
+    scores = _load("scores")
+    logger = make_logger("csv", str(tmp_path / "run" / "logs"), "teacher")
+    for step in range(50, 2001, 50):  # 0.1 per row to step 1,000, then 0.04 / 0.06 alternating
+        logger.log_scalar("train/denoising_mse", 0.1 if step <= 1000 else (0.04 if step % 100 else 0.06), step=step)
+    fit = scores.training_fit(tmp_path / "run", 2000, 1000)
+    assert fit["denoising_mse_rows"] == 20  # steps 1,050 .. 2,000
+    assert fit["denoising_mse"] == pytest.approx(0.05)
+    assert fit["denoising_mse_se"] == pytest.approx(math.sqrt(20 * 0.01**2 / 19 / 20))
+    assert scores.training_fit(tmp_path / "run", 1000, 500)["denoising_mse"] == pytest.approx(0.1)
+    assert scores.training_fit(tmp_path / "elsewhere", 2000, 1000) == {}  # no csv log: no fit, the score decides
+
 
 def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
     """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap. The
@@ -391,17 +417,21 @@ def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
     def score(kept, k):
         return {"normalized_score_mean": by_step[k], "normalized_score_std": 1.0, "episodes": 4}
 
-    def chunks(until_plateau, name):
+    def chunks(until_plateau, name, fit=None):
         ckpt = tmp_path / name / "checkpoint.pt"
         ckpt.parent.mkdir()
         cmd = [sys.executable, "-c", trainer.replace(str(tmp_path / "ckpt"), str(ckpt.parent))]
         return scores.train_in_chunks(
-            "t", cmd, ckpt, 1, 4, tmp_path / f"{name}.json", score, 4, tmp_path / f"{name}.log", until_plateau
+            "t", cmd, ckpt, 1, 4, tmp_path / f"{name}.json", score, 4, tmp_path / f"{name}.log", until_plateau, fit
         )
 
     assert [c["step"] for c in chunks(True, "a")] == [1, 2, 3]  # 30 -> 30.5 is within sqrt(2 / 4) = 0.71
     assert [c["step"] for c in chunks(False, "b")] == [1, 2, 3, 4]
     assert not (tmp_path / "a" / "step4.pt").exists()
+    # the same scores over a fit still falling (1/2 -> 1/3, s.e. 0.01 each) go on past the flat score at 3
+    falling = chunks(True, "c", fit=lambda k: {"denoising_mse": 1.0 / k, "denoising_mse_se": 0.01})
+    assert [c["step"] for c in falling] == [1, 2, 3, 4]
+    assert [c["denoising_mse"] for c in json.loads((tmp_path / "c.json").read_text())] == [1.0, 0.5, 1 / 3, 0.25]
 
 
 def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
@@ -483,6 +513,50 @@ def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
             ],
             None,
         )
+
+
+def test_variants_table_of_teachers_with_differences(tmp_path):
+    from torchrl_cplan.checkpoint import save_checkpoint
+
+    variants = _load("variants")
+
+    def teacher(name, decay_steps):
+        path = tmp_path / f"{name}.pt"
+        config = {
+            "seed": 1,
+            "network": {"sigma_data": 0.5},
+            "replay_buffer": {"batch_size": 256, "horizon": 32},
+            "optim": {"lr": 1e-3, "decay_steps": decay_steps, "min_lr": 0.0, "ema_decay": 0.995},
+        }
+        save_checkpoint(path, {"config": config, "training": {"stage": "teacher", "step": 10000}})
+        return path
+
+    def results(name, checkpoint, mean, std):
+        path = tmp_path / f"{name}.json"
+        row = {"method": "dd", "num_steps": 20, "normalized_score_mean": mean, "normalized_score_std": std}
+        path.write_text(
+            json.dumps(
+                {
+                    "checkpoint": str(checkpoint),
+                    "results": [{**row, "episodes": 50, "seeds": [1000]}],
+                    "checkpoint_training": {"stage": "teacher", "step": 10000},
+                }
+            )
+        )
+        return path
+
+    a, b = teacher("const", None), teacher("cosine", 10000)
+    ra, rb = results("ra", a, 70.0, 30.0), results("rb", b, 80.0, 40.0)
+    runs = [("constant", str(ra), str(a)), ("cosine", str(rb), str(b))]
+    payload = variants.collect(runs, None)
+    assert payload["stage"] == "teacher" and payload["seeds"] == [1000]
+    first, second = payload["entries"]
+    assert (first["decay_steps"], second["decay_steps"], second["teacher_steps"]) == (None, 10000, 10000)
+    assert first["planner"] == "decision_diffuser" and "minus_first" not in first
+    assert second["minus_first"] == pytest.approx(10.0)
+    assert second["minus_first_stderr"] == pytest.approx(math.hypot(30.0, 40.0) / 50**0.5)
+    with pytest.raises(ValueError, match="students' reference"):
+        variants.collect([("constant", str(results("ra", a, 70.0, 30.0)), str(a))], str(results("rb", b, 1.0, 1.0)))
 
 
 def test_train_throughput_smoke(tmp_path, monkeypatch):

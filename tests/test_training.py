@@ -14,6 +14,7 @@ from torchrl_cplan.training import (
     make_logger,
     native_bf16,
     parameters_fingerprint,
+    read_csv_scalar,
     restore_rng_state,
     wandb_mode,
     warmup_schedule,
@@ -172,6 +173,17 @@ class TestLoggers:
         assert rows == ["10,0.1", "20,0.2", "30,0.35"]
         assert (tmp_path / "unit" / "scalars" / "lr.csv").read_text().split() == ["10,1.0"]
         assert not list((tmp_path / "unit").rglob("*.tmp"))
+
+    def test_read_csv_scalar_reads_back_what_the_logger_wrote(self, tmp_path):
+        logger = make_logger("csv", str(tmp_path), "unit")
+        for step, value in ((20, 0.5), (10, 0.75), (30, 0.125)):
+            logger.log_scalar("train/denoising_mse", value, step=step)
+        experiment = str(tmp_path / "unit")
+        assert read_csv_scalar(experiment, "train/denoising_mse") == [(10, 0.75), (20, 0.5), (30, 0.125)]
+        assert read_csv_scalar(experiment, "train/never_logged") == []
+        (tmp_path / "unit" / "scalars" / "train" / "denoising_mse.csv").write_text("10,0.75\n20;0.5\n")
+        with pytest.raises(ValueError, match=r"denoising_mse.csv, line 2"):
+            read_csv_scalar(experiment, "train/denoising_mse")
 
     def test_unknown_backend(self, tmp_path):
         with pytest.raises(ValueError, match="backend"):

@@ -7,7 +7,7 @@ from torchrl_cplan.training.distributed import (
     parameters_fingerprint,
 )
 from torchrl_cplan.training.ema import ExponentialMovingAverage
-from torchrl_cplan.training.logging import make_logger, wandb_mode
+from torchrl_cplan.training.logging import make_logger, read_csv_scalar, wandb_mode
 from torchrl_cplan.training.loop import (
     StopOnSignal,
     Throughput,
@@ -36,6 +36,7 @@ __all__ = [
     "native_bf16",
     "optimizer_step",
     "parameters_fingerprint",
+    "read_csv_scalar",
     "restore_rng_state",
     "wandb_mode",
     "warmup_schedule",

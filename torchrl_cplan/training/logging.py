@@ -17,7 +17,7 @@ from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_cplan._io import atomic_write
 
-__all__ = ["make_logger", "truncate_csv_scalars", "wandb_mode"]
+__all__ = ["make_logger", "read_csv_scalar", "truncate_csv_scalars", "wandb_mode"]
 
 _WANDB_HOST = "api.wandb.ai"
 
@@ -157,3 +157,28 @@ def truncate_csv_scalars(experiment_dir: str, step: int) -> int:
             dropped += len(rows) - len(kept)
             atomic_write(path, lambda f: f.writelines(kept))
     return dropped
+
+
+def read_csv_scalar(experiment_dir: str, name: str) -> list[tuple[int, float]]:
+    """The ``(step, value)`` rows a TorchRL ``CSVLogger`` experiment logged for the scalar ``name`` (e.g.
+    ``"train/denoising_mse"``: ``<experiment_dir>/scalars/train/denoising_mse.csv``), in step order.
+
+    Returns ``[]`` where the experiment logged no such scalar (another backend, or none yet).
+
+    Raises:
+        ValueError: a row that is not ``step,value``, naming the file and the line.
+    """
+    path = os.path.join(experiment_dir, "scalars", *name.split("/")) + ".csv"
+    if not os.path.isfile(path):
+        return []
+    rows = []
+    with open(path) as f:
+        for line_number, row in enumerate(f, start=1):
+            if not row.strip():
+                continue
+            try:
+                step, value = row.split(",")
+                rows.append((int(float(step)), float(value)))
+            except ValueError as err:
+                raise ValueError(f"{path}, line {line_number}: expected 'step,value', found {row.strip()!r}.") from err
+    return sorted(rows)
