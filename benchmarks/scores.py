@@ -38,6 +38,7 @@ import json
 import math
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -206,9 +207,8 @@ def training_fit(run_dir: Path, step: int, window: int, stage: str = "teacher") 
     rows = [value for k, value in logged if step - window < k <= step]
     if len(rows) < 2:
         return {}
-    mean = sum(rows) / len(rows)
-    se = math.sqrt(sum((v - mean) ** 2 for v in rows) / (len(rows) - 1) / len(rows))
-    return {"denoising_mse": mean, "denoising_mse_se": se, "denoising_mse_rows": len(rows)}
+    se = statistics.stdev(rows) / math.sqrt(len(rows))
+    return {"denoising_mse": statistics.fmean(rows), "denoising_mse_se": se, "denoising_mse_rows": len(rows)}
 
 
 def train_in_chunks(
