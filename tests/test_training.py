@@ -2,6 +2,7 @@
 
 import math
 import random
+import shutil
 
 import numpy as np
 import pytest
@@ -166,13 +167,26 @@ class TestLoggers:
         for step in (10, 20, 30):  # the checkpoint was at 20; step 30 was logged, then the run was killed
             first.log_scalar("train/loss", step / 100, step=step)
         first.log_scalar("lr", 1.0, step=10)
-        moved = tmp_path / "elsewhere"  # a copied checkpoint resumes the run its logger state names
-        resumed = make_logger("csv", str(moved), "other", state_dict=first.state_dict(), resume_step=20)
+        resumed = make_logger("csv", str(tmp_path), "unit", state_dict=first.state_dict(), resume_step=20)
         resumed.log_scalar("train/loss", 0.35, step=30)
         rows = (tmp_path / "unit" / "scalars" / "train" / "loss.csv").read_text().split()
         assert rows == ["10,0.1", "20,0.2", "30,0.35"]
         assert (tmp_path / "unit" / "scalars" / "lr.csv").read_text().split() == ["10,1.0"]
         assert not list((tmp_path / "unit").rglob("*.tmp"))
+
+    def test_csv_resume_of_a_copied_run_writes_to_the_copy(self, tmp_path):
+        original = tmp_path / "original" / "logs"
+        first = make_logger("csv", str(original), "teacher")
+        for step in (10, 20, 30):
+            first.log_scalar("train/loss", step / 100, step=step)
+        before = (original / "teacher" / "scalars" / "train" / "loss.csv").read_text()
+        copy = tmp_path / "copy" / "logs"  # the run folder copied to branch the run from its step-20 checkpoint
+        shutil.copytree(original, copy)
+        resumed = make_logger("csv", str(copy), "teacher", state_dict=first.state_dict(), resume_step=20)
+        resumed.log_scalar("train/loss", 0.5, step=30)
+        assert (original / "teacher" / "scalars" / "train" / "loss.csv").read_text() == before
+        rows = (copy / "teacher" / "scalars" / "train" / "loss.csv").read_text().split()
+        assert rows == ["10,0.1", "20,0.2", "30,0.5"]
 
     def test_read_csv_scalar_reads_back_what_the_logger_wrote(self, tmp_path):
         logger = make_logger("csv", str(tmp_path), "unit")

@@ -90,7 +90,10 @@ def make_logger(
         project: the wandb project.
         mode: wandb's mode, see :func:`wandb_mode`.
         config: the resolved configuration (plain containers).
-        state_dict: a logger ``state_dict()`` saved in a checkpoint: continue the same run (same wandb run id).
+        state_dict: a logger ``state_dict()`` saved in a checkpoint: continue the same run (same wandb run id,
+            same csv counters). The logger writes under ``log_dir`` and ``exp_name`` all the same, not where the
+            saved state says it wrote: a run folder copied to branch a run resumes in the copy and leaves the
+            original's logs as they were.
         resume_step: the step of the checkpoint a run resumes from. csv rows logged after it (by the run that was
             interrupted; the resumed run logs those steps again) are dropped, so every step appears once.
         init_timeout: the bound given to ``WANDB_INIT_TIMEOUT`` (seconds).
@@ -126,8 +129,10 @@ def make_logger(
         except ImportError as err:
             raise ImportError("logger=tensorboard needs the tensorboard package (pip install tensorboard).") from err
     os.makedirs(log_dir, exist_ok=True)
+    if state_dict is not None:  # TorchRL's state names the folder it wrote to, the original's for a copied run
+        state_dict = {**state_dict, "log_dir": os.path.abspath(log_dir), "exp_name": exp_name}
     logger = get_logger(backend, logger_name=log_dir, experiment_name=exp_name, state_dict=state_dict, **kwargs)
-    if backend == "csv" and resume_step is not None:  # where it writes: a state_dict's run may live elsewhere
+    if backend == "csv" and resume_step is not None:
         truncate_csv_scalars(logger.experiment.log_dir, resume_step)
     if config is not None and backend != "wandb":
         logger.log_hparams(dict(config))
