@@ -798,3 +798,42 @@ def test_data_flips_against_hand_counts(tmp_path, monkeypatch):
     assert d["all"]["episodes"] == 2 and d["parts"] == {}
     assert [(p["step"], p["states"]) for p in d["pitch_by_step"]] == [(0, 2), (25, 1)]
     assert all(0 <= p["passed_threshold_share"] <= 1 for p in d["pitch_by_step"])
+
+
+def test_training_curve_shares_rises_and_plateau(tmp_path):
+    """benchmarks/training_curve.py: shares of the paper's 2e5 x 512 samples, rises with the s.e. of the difference
+    (by hand), the plateau rule of scores.py, a curve.json and a results file's entry, and errors naming the file."""
+    curve = [
+        {"step": 20000, "normalized_score_mean": 80.0, "normalized_score_std": 30.0, "episodes": 100,
+         "denoising_mse": 0.0130, "denoising_mse_se": 0.0003},
+        {"step": 10000, "normalized_score_mean": 70.0, "normalized_score_std": 40.0, "episodes": 100,
+         "denoising_mse": 0.0150, "denoising_mse_se": 0.0004},
+    ]  # fmt: skip
+    (tmp_path / "curve.json").write_text(json.dumps(curve))
+    flat = [{"step": s, "normalized_score_mean": 50.0, "normalized_score_std": 10.0, "episodes": 10} for s in (1, 2)]
+    results = {"entries": [
+        {"task": "hopper-medium-expert", "planner": "decision_diffuser", "seeds": [2], "teacher_batch_size": 512,
+         "score_vs_teacher_steps": flat},
+        {"task": "hopper-medium-expert", "planner": "consistency", "seeds": [2], "score_vs_teacher_steps": flat},
+    ]}  # fmt: skip
+    (tmp_path / "scores.json").write_text(json.dumps(results))
+    out = tmp_path / "curve_out.json"
+    result = _load("training_curve").main(
+        ["--curve", "a", str(tmp_path / "curve.json"), "--curve", "b", str(tmp_path / "scores.json"), "2",
+         "--task", "hopper-medium-expert", "--line", "90", "target", "--out", str(out)]
+    )  # fmt: skip
+    a, b = result["curves"]["a"], result["curves"]["b"]
+    assert [r["step"] for r in a["points"]] == [10000, 20000]
+    assert a["points"][0]["share_of_paper"] == pytest.approx(10000 * 256 / (200_000 * 512))
+    assert b["points"][0]["share_of_paper"] == pytest.approx(1 * 512 / (200_000 * 512))
+    rise = a["points"][1]
+    assert rise["score_se"] == pytest.approx(3.0)
+    assert (rise["rise"], rise["rise_se"]) == (pytest.approx(10.0), pytest.approx(5.0))  # hypot(3, 4)
+    assert (rise["fit_fall"], rise["fit_fall_se"]) == (pytest.approx(0.0020), pytest.approx(0.0005))
+    assert not a["plateau"] and b["plateau"]  # a rose by 2 s.e.; b is flat and carries no fit
+    assert json.loads(out.read_text())["settings"]["lines"] == [[90.0, "target"]]
+    assert out.with_suffix(".png").stat().st_size > 0
+    with pytest.raises(ValueError, match=r"scores.json: 0 Decision Diffuser entries .* seed 1"):
+        _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
+    with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
+        _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "--out", str(out)])
