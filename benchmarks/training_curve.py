@@ -144,28 +144,12 @@ def plot(result: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     for k, (label, curve) in enumerate(result["curves"].items()):
-        rows = curve["points"]
-        share = [100 * r["share_of_paper"] for r in rows]
-        axes[0].errorbar(
-            share,
-            [r["score"] for r in rows],
-            yerr=[r["score_se"] for r in rows],
-            marker="o",
-            capsize=3,
-            color=f"C{k}",
-            label=label,
-        )
-        fit = [r for r in rows if "denoising_mse" in r]
-        if fit:
-            axes[1].errorbar(
-                [100 * r["share_of_paper"] for r in fit],
-                [r["denoising_mse"] for r in fit],
-                yerr=[r["denoising_mse_se"] for r in fit],
-                marker="o",
-                capsize=3,
-                color=f"C{k}",
-                label=label,
-            )
+        for ax, key in zip(axes, ("score", "denoising_mse")):
+            rows = [r for r in curve["points"] if key in r]
+            if rows:
+                share = [100 * r["share_of_paper"] for r in rows]
+                value, se = [r[key] for r in rows], [r[f"{key}_se"] for r in rows]
+                ax.errorbar(share, value, yerr=se, marker="o", capsize=3, color=f"C{k}", label=label)
     axes[0].set_ylabel("DD N = 20 normalised score (± s.e.)")
     task = result["settings"]["task"]
     axes[0].set_title("teacher score against training samples" + (f" ({task})" if task else ""))
