@@ -179,22 +179,32 @@ def select_guidance(
     return best["guidance_scale"], best["times"], points
 
 
+def chunk_rise(a: dict, b: dict) -> dict:
+    """From curve point ``a`` to the next one ``b``: the score's ``rise`` with ``rise_se``, the standard error of the
+    difference (each point's ``std / sqrt(episodes)``, episodes independent), and where both points carry the
+    training fit (:func:`training_fit`), its ``fit_fall`` with ``fit_fall_se``."""
+    rise = {
+        "rise": b["normalized_score_mean"] - a["normalized_score_mean"],
+        "rise_se": math.sqrt(sum(p["normalized_score_std"] ** 2 / p["episodes"] for p in (a, b))),
+    }
+    if all("denoising_mse" in p for p in (a, b)):
+        rise["fit_fall"] = a["denoising_mse"] - b["denoising_mse"]
+        rise["fit_fall_se"] = math.hypot(a["denoising_mse_se"], b["denoising_mse_se"])
+    return rise
+
+
 def plateaued(curve: list[dict]) -> bool:
     """The stopping rule of ``--until-plateau``: the last scored chunk rose over the one before it by no more than
-    the standard error of their difference (each point's ``std / sqrt(episodes)``, episodes independent) and, where
-    both points carry the training fit (:func:`training_fit`), its denoising error fell by no more than the standard
-    error of that difference: a flat score over a network that still fits better is not a plateau."""
+    the standard error of their difference and, where both points carry the training fit, its denoising error fell
+    by no more than the standard error of that difference (:func:`chunk_rise`): a flat score over a network that
+    still fits better is not a plateau."""
     points = [c for c in curve if "normalized_score_mean" in c]
     if len(points) < 2:
         return False
-    a, b = points[-2:]
-    se = math.sqrt(sum(p["normalized_score_std"] ** 2 / p["episodes"] for p in (a, b)))
-    if b["normalized_score_mean"] - a["normalized_score_mean"] > se:
+    rise = chunk_rise(*points[-2:])
+    if rise["rise"] > rise["rise_se"]:
         return False
-    if all("denoising_mse" in p for p in (a, b)):
-        fit_se = math.hypot(a["denoising_mse_se"], b["denoising_mse_se"])
-        return a["denoising_mse"] - b["denoising_mse"] <= fit_se
-    return True
+    return "fit_fall" not in rise or rise["fit_fall"] <= rise["fit_fall_se"]
 
 
 def training_fit(run_dir: Path, step: int, window: int, stage: str = "teacher") -> dict:

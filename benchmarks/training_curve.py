@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
 from report import PAPER_SAMPLES  # noqa: E402
-from scores import plateaued  # noqa: E402
+from scores import chunk_rise, plateaued  # noqa: E402
 
 
 def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) -> tuple[list[dict], int]:
@@ -63,8 +63,8 @@ def summarise(points: list[dict], batch_size: int) -> dict:
     scored = sorted((p for p in points if "normalized_score_mean" in p), key=lambda p: p["step"])
     if not scored:
         raise ValueError("the curve has no scored points (normalized_score_mean).")
-    rows, before = [], None
-    for p in scored:
+    rows = []
+    for k, p in enumerate(scored):
         se = p["normalized_score_std"] / math.sqrt(p["episodes"])
         row = {
             "step": p["step"],
@@ -78,14 +78,9 @@ def summarise(points: list[dict], batch_size: int) -> dict:
         }
         if "denoising_mse" in p:
             row["denoising_mse"], row["denoising_mse_se"] = p["denoising_mse"], p["denoising_mse_se"]
-        if before is not None:
-            row["rise"] = row["score"] - before["score"]
-            row["rise_se"] = math.hypot(se, before["score_se"])
-            if "denoising_mse" in row and "denoising_mse" in before:
-                row["fit_fall"] = before["denoising_mse"] - row["denoising_mse"]
-                row["fit_fall_se"] = math.hypot(row["denoising_mse_se"], before["denoising_mse_se"])
+        if k:
+            row.update(chunk_rise(scored[k - 1], p))
         rows.append(row)
-        before = row
     return {"batch_size": batch_size, "points": rows, "plateau": plateaued(scored)}
 
 
