@@ -4,6 +4,7 @@
     python benchmarks/report.py --readme docs/results.md   # rewrite the block between the scores-table markers
     python benchmarks/report.py --scores benchmarks/results/scores_long.json --block scores-long-table \
         --readme docs/results.md                               # the long preset's table, its own block
+    python benchmarks/report.py --scores A.json B.json          # B's (task, training seed) runs replace A's
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
 episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The
@@ -203,6 +204,16 @@ def table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def merge(payloads: list[dict]) -> dict:
+    """One payload of several results files: a later file's entries replace an earlier one's of the same task and
+    training seeds (a seed trained again, e.g. to its plateau); the date is the latest file's."""
+    entries = []
+    for payload in payloads:
+        runs = {(e["task"], tuple(e["seeds"])) for e in payload["entries"]}
+        entries = [e for e in entries if (e["task"], tuple(e["seeds"])) not in runs] + payload["entries"]
+    return {**payloads[-1], "entries": entries}
+
+
 def rewrite_readme(readme: Path, text: str, block: str = "scores-table") -> None:
     """Replace the block between the markers, atomically (a temporary file, then a rename)."""
     start, end = markers(block)
@@ -215,14 +226,22 @@ def rewrite_readme(readme: Path, text: str, block: str = "scores-table") -> None
 
 def main(argv=None) -> str:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scores", default=str(ROOT / "benchmarks" / "results" / "scores.json"))
+    parser.add_argument(
+        "--scores",
+        nargs="+",
+        default=[str(ROOT / "benchmarks" / "results" / "scores.json")],
+        help="results files of benchmarks/scores.py; with several, a later file's (task, seed) runs replace an "
+        "earlier one's",
+    )
     parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
     parser.add_argument("--block", default="scores-table", help="the name in the block's markers")
     args = parser.parse_args(argv)
-    path = Path(args.scores)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: run benchmarks/scores.py first")
-    text = table(json.loads(path.read_text()))
+    payloads = []
+    for path in map(Path, args.scores):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} does not exist: run benchmarks/scores.py first")
+        payloads.append(json.loads(path.read_text()))
+    text = table(merge(payloads))
     if args.readme:
         rewrite_readme(Path(args.readme), text, args.block)
     else:

@@ -357,7 +357,7 @@ def behaviour_cloning(
         "steps_trained": int(steps),
         "wall_s": time.perf_counter() - start,
     }
-    out.write_text(json.dumps(result))
+    write_json(out, result)
     return result
 
 

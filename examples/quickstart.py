@@ -24,6 +24,7 @@ import train_teacher
 from hydra import compose
 from omegaconf import DictConfig
 
+from torchrl_cplan._io import atomic_write
 from torchrl_cplan.checkpoint import load_checkpoint
 
 import evaluate
@@ -100,7 +101,7 @@ def main(cfg: DictConfig) -> None:
         *(f"{name}: {path}" for name, path in summary["files"].items()),
     ]
     text = "\n".join(lines)
-    (run_dir / "quickstart.txt").write_text(text + "\n")
+    atomic_write(run_dir / "quickstart.txt", lambda f: f.write(text + "\n"))
     print(text)
 
 

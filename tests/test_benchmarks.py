@@ -168,6 +168,26 @@ def test_report_adds_the_teacher_denoiser_column_only_where_measured():
     assert cells[-2].endswith(" / 58")
 
 
+def test_report_merges_files_a_later_seed_run_replacing_the_earlier(tmp_path):
+    report = _load("report")
+    old, _ = _payload()
+    retrained = [{**e, "teacher_steps": 30000} for e in old["entries"] if e["seeds"] == [1]]
+    new = {"date": "2026-12-21", "entries": retrained}
+    for e in new["entries"]:
+        e["normalized_score_mean"] += 100.0
+    merged = report.merge([old, new])
+    assert merged["date"] == "2026-12-21" and len(merged["entries"]) == len(old["entries"])
+    assert [e for e in merged["entries"] if e["seeds"] == [0]] == [e for e in old["entries"] if e["seeds"] == [0]]
+    assert all(e["teacher_steps"] == 30000 for e in merged["entries"] if e["seeds"] == [1])
+    paths = [tmp_path / "old.json", tmp_path / "new.json"]
+    for path, payload in zip(paths, (old, new)):
+        path.write_text(json.dumps(payload))
+    text = report.main(["--scores", *map(str, paths)])
+    assert text == report.table(merged) and "| 0,1 | 9000,30000 / 6000 | 2.2%,7.5% |" in text
+    with pytest.raises(FileNotFoundError, match="missing.json"):
+        report.main(["--scores", str(paths[0]), str(tmp_path / "missing.json")])
+
+
 def test_report_rewrites_only_its_block(tmp_path):
     report = _load("report")
     readme = tmp_path / "README.md"

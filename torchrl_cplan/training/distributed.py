@@ -79,8 +79,7 @@ def parameters_fingerprint(module: torch.nn.Module) -> torch.Tensor:
 def check_replicas(module: torch.nn.Module, ctx: DistributedContext, path: str | os.PathLike | None = None) -> list:
     """Gathers every rank's :func:`parameters_fingerprint`, writes them to ``path`` (rank 0) and raises a
     ``RuntimeError`` if the replicas' weights differ (data parallelism must keep them identical)."""
-    import json
-    from pathlib import Path
+    from torchrl_cplan.provenance import write_json
 
     local = parameters_fingerprint(module).to(ctx.device)
     if not ctx.enabled:
@@ -89,8 +88,7 @@ def check_replicas(module: torch.nn.Module, ctx: DistributedContext, path: str |
     dist.all_gather(gathered, local)
     rows = [g.tolist() for g in gathered]
     if ctx.is_main and path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps({"world_size": ctx.world_size, "fingerprints": rows}))
+        write_json(path, {"world_size": ctx.world_size, "fingerprints": rows})
     if any(r != rows[0] for r in rows):
         raise RuntimeError(f"The {ctx.world_size} replicas' weights differ: {rows}.")
     return rows
