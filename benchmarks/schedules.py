@@ -11,7 +11,9 @@ teacher and the student), at one guidance scale, on ``--episodes`` episodes of `
 * ``dd:N@S``: the Decision Diffuser baseline, Heun over ``N`` Karras levels from ``sigma_max = S`` (the teacher's
   T is 80).
 
-Every point is cached in ``--work-dir`` (rerun the same command to resume). Writes a JSON with every point's score
+``--eval-args`` go on every point's command (e.g. ``planner.return_condition=reduce planner.temperature=0.0`` for
+halfcheetah's recipe). Every point is cached in ``--work-dir`` (rerun the same command to resume; a cached point is
+reused only where its command holds the ``--eval-args``). Writes a JSON with every point's score
 and standard error, network calls and latency, and a plot of score against the first noise level.
 
     python benchmarks/schedules.py --checkpoint runs/.../distill/step2000.pt --guidance-scale 3 --seed 1000 \\
@@ -96,6 +98,7 @@ def evaluate(spec: str, args) -> dict:
             "logger=csv",
             "logger.progress=false",
             "eval.draw_plans=false",
+            *args.eval_args,
         ]
         run_dir.mkdir(parents=True, exist_ok=True)
         run(cmd, run_dir.parent / f"{run_dir.name}.log")
@@ -119,7 +122,8 @@ def evaluate(spec: str, args) -> dict:
 def _same_episodes(summary: dict, args) -> bool:
     (r,) = summary["results"]
     return (
-        r["episodes"] == args.episodes
+        all(o in summary.get("command", "") for o in args.eval_args)
+        and r["episodes"] == args.episodes
         and r["seeds"] == [args.seed]
         and abs(r["guidance_scale"] - args.guidance_scale) < 1e-9
     )
@@ -224,6 +228,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--eval-envs", type=int, default=50)
     parser.add_argument("--max-episode-steps", type=int, default=None, help="default: the task's")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--eval-args", nargs="*", default=[], help="extra hydra overrides of every evaluate.py call")
     parser.add_argument("--work-dir", default=str(ROOT / "runs" / "schedules"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "schedules.json"))
     parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
@@ -238,7 +243,12 @@ def main(argv=None) -> dict:
         "cpu",
         seeds=[args.seed],
         checkpoint=str(args.checkpoint),
-        settings={"guidance_scale": args.guidance_scale, "episodes": args.episodes, "eval_envs": args.eval_envs},
+        settings={
+            "guidance_scale": args.guidance_scale,
+            "episodes": args.episodes,
+            "eval_envs": args.eval_envs,
+            "eval_args": args.eval_args,
+        },
         points=points,
         files=files,
     )

@@ -367,6 +367,34 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     assert "| teacher's guided denoiser per step | t = 5 (ode) | 1 |" in text and "seed 1000" in text
 
 
+def test_schedules_eval_args_reach_every_point_and_its_cache(tmp_path, monkeypatch):
+    """--eval-args go on every evaluate.py command; a cached point evaluated without them is evaluated again."""
+    schedules = _load("schedules")
+    calls = []
+    row = {"guidance_scale": 1.0, "episodes": 2, "seeds": [1000], "normalized_score_mean": 5.0}
+    row.update(normalized_score_std=2.0, network_calls_per_action=1, ms_per_action_median=3.0, num_envs=2)
+
+    def fake_run(cmd, log):
+        calls.append(cmd)
+        cached(" ".join(cmd))
+
+    def cached(command):
+        out = tmp_path / "work" / "cp_5" / "results.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"command": command, "results": [row]}))
+
+    monkeypatch.setattr(schedules, "run", fake_run)
+    argv = ["--checkpoint", "c.pt", "--point", "cp:5", "--episodes", "2", "--work-dir", str(tmp_path / "work")]
+    argv += ["--out", str(tmp_path / "s.json"), "--eval-args", "planner.temperature=0.0"]
+    cached("python examples/evaluate.py checkpoint=c.pt")  # evaluated without the override: stale
+    payload = schedules.main(argv)
+    assert len(calls) == 1 and calls[0][-1] == "planner.temperature=0.0"
+    assert payload["settings"]["eval_args"] == ["planner.temperature=0.0"]
+    assert payload["points"][0]["normalized_score_stderr"] == pytest.approx(2.0 / 2**0.5)
+    schedules.main(argv)
+    assert len(calls) == 1  # the same override: the cache holds
+
+
 def test_schedule_points_are_parsed_with_errors_that_name_them():
     schedules = _load("schedules")
     assert schedules.parse_point("cp:5,1.38") == {"method": "cp", "num_steps": 2, "times": [5.0, 1.38]}
