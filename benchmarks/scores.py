@@ -289,6 +289,12 @@ def student_root(work: Path, teacher_checkpoint: Path, teacher_step: int) -> Pat
     return work / f"from_teacher_step{teacher_step}"
 
 
+def _finished(r: dict) -> dict:
+    """One final evaluation's row, as :func:`record_progress` keeps it."""
+    keys = ("num_steps", "guidance_scale", "times", "normalized_score_mean", "normalized_score_std", "episodes")
+    return {"planner": planner_of(r), **{k: r.get(k) for k in keys}}
+
+
 def _score(results: list[dict], seed: int) -> dict:
     r = results[0]
     return {
@@ -361,6 +367,31 @@ def behaviour_cloning(
     return result
 
 
+def new_payload() -> dict:
+    """An empty results file: the header and its note."""
+    return header(
+        "cpu",
+        entries=[],
+        note=(
+            "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
+            "trained on this machine (each entry's settings name its preset)"
+        ),
+    )
+
+
+def run_name(task: str, seed: int) -> str:
+    return f"{task} seed {seed}"
+
+
+def record_progress(out: Path, task: str, seed: int, **stages) -> None:
+    """Add ``stages`` (each finished stage of a run whose entries are not written yet) to the results file's
+    ``in_progress[<task> seed <k>]``, so that a pipeline cut off mid-way has its finished stages in the file to commit;
+    :func:`main` drops the record when the run's entries are written."""
+    payload = load_json(out, None) or new_payload()
+    payload.setdefault("in_progress", {}).setdefault(run_name(task, seed), {}).update(stages)
+    write_json(out, payload)
+
+
 def run_task(task: str, seed: int, args) -> list[dict]:
     from torchrl_cplan.checkpoint import load_checkpoint
     from torchrl_cplan.data import make_dataset
@@ -395,6 +426,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
+    out = Path(args.out)
+    record_progress(out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"])
 
     # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
     root = student_root(work, best_ckpt, best["step"])
@@ -432,6 +465,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.until_plateau,
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
+    record_progress(out, task, seed, score_vs_distill_steps=distill_curve, distill_steps=best_student["step"])
 
     # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N
     # of Figure 2 on --figure-task), 5. behaviour cloning
@@ -448,6 +482,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         log,
         [None, *args.cp_times] if args.cp_default_times else args.cp_times,
     )
+    record_progress(out, task, seed, guidance_selection={"dd": dd_selection, "cp": cp_selection})
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
     cp_eval = root / f"eval_cp_step{best_student['step']}"
     finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None)]
@@ -457,11 +492,10 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         finals += [(student_ckpt, cp_eval, [2], [], w_cp, times), (student_ckpt, cp_eval, [1], [], w_cp, times[:1])]
         others = [n for n in cp_steps if n not in (1, 2)]
         finals += [(student_ckpt, cp_eval, others, [], w_cp, None)] if others else []
-    results = [
-        r
-        for checkpoint, out_dir, cps, dds, w, t in finals
-        for r in evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
-    ]
+    results = []
+    for checkpoint, out_dir, cps, dds, w, t in finals:
+        results += evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
+        record_progress(out, task, seed, evaluations=[_finished(r) for r in results])
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
         results += evaluate(
             student_ckpt,
@@ -793,14 +827,11 @@ def main(argv=None):
     runs = sorted(((t, s) for t in args.tasks for s in seeds_of(t)), key=lambda r: seeds_of(r[0]).index(r[1]))
     for task, seed in runs:
         entries = run_task(task, seed, args)
-        payload = load_json(out, None) or header(
-            "cpu",
-            entries=[],
-            note=(
-                "D4RL-style datasets generated here on Gymnasium v5 and PointMaze, not the D4RL files; "
-                "trained on this machine (each entry's settings name its preset)"
-            ),
-        )
+        payload = load_json(out, None) or new_payload()
+        progress = payload.pop("in_progress", {})
+        progress.pop(run_name(task, seed), None)  # its entries replace the run's finished stages
+        if progress:
+            payload["in_progress"] = progress
         now = header("cpu")
         payload.update({k: v for k, v in now.items() if k in ("command", "date", "machine", "versions")})
         payload["entries"] = [e for e in payload["entries"] if not (e["task"] == task and e["seeds"] == [seed])]

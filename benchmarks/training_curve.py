@@ -14,7 +14,8 @@ the last two points. Writes the JSON (command, machine, versions) and a plot bes
         --out benchmarks/results/training_curve_hopper-medium-expert.json
 
 ``--curve LABEL PATH [SEED]``: a ``curve.json`` (its teacher's batch is ``--batch-size``), or a results file and the
-training seed whose Decision Diffuser entry of ``--task`` holds the curve (its batch is the entry's).
+training seed whose Decision Diffuser entry of ``--task`` holds the curve (its batch is the entry's), or, for a run
+not finished yet, whose ``in_progress`` record does (its batch is ``--batch-size``).
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
         and (task is None or e.get("task") == task)
         and e.get("score_vs_teacher_steps")
     ]
+    running = payload.get("in_progress", {}).get(f"{task} seed {seed}", {}).get("score_vs_teacher_steps")
+    if not entries and running:  # a run whose teacher is done and whose entries are not written yet
+        return running, batch_size
     if len(entries) != 1:
         raise ValueError(
             f"{path}: {len(entries)} Decision Diffuser entries with a teacher curve for training seed {seed}"

@@ -287,6 +287,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
+    assert "in_progress" not in result  # the run's finished stages went with its entries
     assert result["settings"]["distill_eval_every"] == 4 and result["settings"]["curve_seed"] == 1000
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     assert result["settings"]["distill_distance"] == "pseudo_huber"
@@ -739,6 +740,38 @@ def test_scores_without_default_times_needs_a_schedule(capsys):
     assert "--no-cp-default-times needs at least one --cp-times schedule" in capsys.readouterr().err
 
 
+def test_scores_records_finished_stages_until_the_entries_land(tmp_path, monkeypatch):
+    """Each finished stage goes to the results file's in_progress at once (beside other runs' entries, untouched);
+    the run's entries replace its record, another run's record stays."""
+    scores = _load("scores")
+    out = tmp_path / "scores.json"
+    kept = {"task": "hopper-medium", "seeds": [0], "planner": "behaviour_cloning", "steps": None}
+    kept["normalized_score_mean"] = 1.0
+    out.write_text(json.dumps({"entries": [kept], "in_progress": {"hopper-medium seed 1": {"teacher_steps": 5}}}))
+    curve = [{"step": 10, "normalized_score_mean": 50.0}]
+    seen = {}
+
+    def fake_run_task(task, seed, args):
+        scores.record_progress(Path(args.out), task, seed, score_vs_teacher_steps=curve, teacher_steps=10)
+        scores.record_progress(Path(args.out), task, seed, distill_steps=4)
+        seen.update(json.loads(out.read_text()))
+        return [{**kept, "task": task, "seeds": [seed]}]
+
+    monkeypatch.setattr(scores, "run_task", fake_run_task)
+    monkeypatch.setattr(scores, "plot_all", lambda *a: None)
+    scores.main(["--tasks", "hopper-medium-expert", "--seeds", "3", "--out", str(out)])
+    assert seen["entries"] == [kept]  # cut off here, the file holds the finished stages and the old entries
+    assert seen["in_progress"]["hopper-medium-expert seed 3"] == {
+        "score_vs_teacher_steps": curve,
+        "teacher_steps": 10,
+        "distill_steps": 4,
+    }
+    result = json.loads(out.read_text())
+    assert result["in_progress"] == {"hopper-medium seed 1": {"teacher_steps": 5}}
+    runs = [(e["task"], e["seeds"]) for e in result["entries"]]
+    assert runs == [("hopper-medium", [0]), ("hopper-medium-expert", [3])]
+
+
 def test_scores_eval_args_reach_every_evaluation_and_its_cache(tmp_path, monkeypatch):
     """--eval-args go on every evaluate.py command; a cached result evaluated without them is evaluated again."""
     import argparse
@@ -863,7 +896,7 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         {"task": "hopper-medium-expert", "planner": "decision_diffuser", "seeds": [2], "teacher_batch_size": 512,
          "score_vs_teacher_steps": flat},
         {"task": "hopper-medium-expert", "planner": "consistency", "seeds": [2], "score_vs_teacher_steps": flat},
-    ]}  # fmt: skip
+    ], "in_progress": {"hopper-medium-expert seed 3": {"score_vs_teacher_steps": curve}}}  # fmt: skip
     (tmp_path / "scores.json").write_text(json.dumps(results))
     out = tmp_path / "curve_out.json"
     result = _load("training_curve").main(
@@ -881,6 +914,10 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
     assert not a["plateau"] and b["plateau"]  # a rose by 2 s.e.; b is flat and carries no fit
     assert json.loads(out.read_text())["settings"]["lines"] == [[90.0, "target"]]
     assert out.with_suffix(".png").stat().st_size > 0
+    running = _load("training_curve").main(
+        ["--curve", "r", str(tmp_path / "scores.json"), "3", "--task", "hopper-medium-expert", "--out", str(out)]
+    )["curves"]["r"]  # a run not finished yet: its in_progress teacher curve, at --batch-size
+    assert running["points"] == a["points"]
     with pytest.raises(ValueError, match=r"scores.json: 0 Decision Diffuser entries .* seed 1"):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
     with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
