@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
-from scores import run  # noqa: E402  (the command, appended to its log, then run from the repository root)
+from scores import evaluated_with, run  # noqa: E402  (run: the command, appended to its log, then run from the root)
 
 
 def parse_point(spec: str) -> dict:
@@ -122,7 +122,7 @@ def evaluate(spec: str, args) -> dict:
 def _same_episodes(summary: dict, args) -> bool:
     (r,) = summary["results"]
     return (
-        all(o in summary.get("command", "") for o in args.eval_args)
+        evaluated_with(summary, args.eval_args)
         and r["episodes"] == args.episodes
         and r["seeds"] == [args.seed]
         and abs(r["guidance_scale"] - args.guidance_scale) < 1e-9

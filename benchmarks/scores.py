@@ -115,7 +115,7 @@ def evaluate(
     extra = list(getattr(args, "eval_args", []))
     if (
         cached
-        and all(o in payload.get("command", "") for o in extra)  # evaluated with the same --eval-args
+        and evaluated_with(payload, extra)
         and all(r["episodes"] == episodes for r in cached)
         and {(r["method"], r["num_steps"]) for r in cached} == wanted
     ):
@@ -145,6 +145,12 @@ def evaluate(
         log,
     )
     return json.loads(out.read_text())["results"]
+
+
+def evaluated_with(summary: dict, overrides) -> bool:
+    """Whether an ``evaluate.py`` results file's command holds every one of ``overrides`` (the ``--eval-args`` a
+    cached evaluation must have been run with to be reused)."""
+    return all(o in summary.get("command", "") for o in overrides)
 
 
 def guidance_dir(prefix: Path, w: float) -> Path:

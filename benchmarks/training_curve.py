@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
 from report import PAPER_SAMPLES  # noqa: E402
-from scores import chunk_rise, plateaued  # noqa: E402
+from scores import chunk_rise, plateaued, run_name  # noqa: E402
 
 
 def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) -> tuple[list[dict], int]:
@@ -51,7 +51,7 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
         and (task is None or e.get("task") == task)
         and e.get("score_vs_teacher_steps")
     ]
-    running = payload.get("in_progress", {}).get(f"{task} seed {seed}", {}).get("score_vs_teacher_steps")
+    running = payload.get("in_progress", {}).get(run_name(task, seed), {}).get("score_vs_teacher_steps")
     if not entries and running:  # a run whose teacher is done and whose entries are not written yet
         return running, batch_size
     if len(entries) != 1:
