@@ -515,6 +515,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             times=times,
             overrides=("planner.consistency_function=[ode,ode]", "planner.ode_steps=1"),
         )
+        record_progress(out, task, seed, evaluations=[_finished(r) for r in results])
     selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
