@@ -432,8 +432,11 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
+    teacher_batch = load_checkpoint(best_ckpt, require=("config",))["config"]["replay_buffer"]["batch_size"]
     out = Path(args.out)
-    record_progress(out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"])
+    record_progress(
+        out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"], teacher_batch_size=teacher_batch
+    )
 
     # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
     root = student_root(work, best_ckpt, best["step"])
@@ -520,7 +523,6 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
     )
-    teacher_batch = load_checkpoint(best_ckpt, require=("config",))["config"]["replay_buffer"]["batch_size"]
     stops = {
         stage: ("plateau" if args.until_plateau and plateaued(c) else "cap")
         for stage, c in (("teacher", curve), ("student", distill_curve))

@@ -15,7 +15,8 @@ the last two points. Writes the JSON (command, machine, versions) and a plot bes
 
 ``--curve LABEL PATH [SEED]``: a ``curve.json`` (its teacher's batch is ``--batch-size``), or a results file and the
 training seed whose Decision Diffuser entry of ``--task`` holds the curve (its batch is the entry's), or, for a run
-not finished yet, whose ``in_progress`` record does (its batch is ``--batch-size``).
+not finished yet, whose ``in_progress`` record does (its batch is the record's, where it has one, else
+``--batch-size``).
 """
 
 from __future__ import annotations
@@ -51,9 +52,9 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
         and (task is None or e.get("task") == task)
         and e.get("score_vs_teacher_steps")
     ]
-    running = payload.get("in_progress", {}).get(run_name(task, seed), {}).get("score_vs_teacher_steps")
-    if not entries and running:  # a run whose teacher is done and whose entries are not written yet
-        return running, batch_size
+    running = payload.get("in_progress", {}).get(run_name(task, seed), {})
+    if not entries and running.get("score_vs_teacher_steps"):  # a run whose entries are not written yet
+        return running["score_vs_teacher_steps"], running.get("teacher_batch_size", batch_size)
     if len(entries) != 1:
         raise ValueError(
             f"{path}: {len(entries)} Decision Diffuser entries with a teacher curve for training seed {seed}"

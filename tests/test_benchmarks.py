@@ -896,7 +896,10 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         {"task": "hopper-medium-expert", "planner": "decision_diffuser", "seeds": [2], "teacher_batch_size": 512,
          "score_vs_teacher_steps": flat},
         {"task": "hopper-medium-expert", "planner": "consistency", "seeds": [2], "score_vs_teacher_steps": flat},
-    ], "in_progress": {"hopper-medium-expert seed 3": {"score_vs_teacher_steps": curve}}}  # fmt: skip
+    ], "in_progress": {
+        "hopper-medium-expert seed 3": {"score_vs_teacher_steps": curve},
+        "hopper-medium-expert seed 4": {"score_vs_teacher_steps": curve, "teacher_batch_size": 64},
+    }}  # fmt: skip
     (tmp_path / "scores.json").write_text(json.dumps(results))
     out = tmp_path / "curve_out.json"
     result = _load("training_curve").main(
@@ -918,6 +921,10 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         ["--curve", "r", str(tmp_path / "scores.json"), "3", "--task", "hopper-medium-expert", "--out", str(out)]
     )["curves"]["r"]  # a run not finished yet: its in_progress teacher curve, at --batch-size
     assert running["points"] == a["points"]
+    small = _load("training_curve").main(
+        ["--curve", "r", str(tmp_path / "scores.json"), "4", "--task", "hopper-medium-expert", "--out", str(out)]
+    )["curves"]["r"]  # a record that carries its teacher's batch: that batch, not --batch-size
+    assert small["points"][0]["samples"] == 10000 * 64
     with pytest.raises(ValueError, match=r"scores.json: 0 Decision Diffuser entries .* seed 1"):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
     with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
