@@ -13,7 +13,8 @@ the last two points. Writes the JSON (command, machine, versions) and a plot bes
         --task hopper-medium-expert --line 90 "the issue's target" \\
         --out benchmarks/results/training_curve_hopper-medium-expert.json
 
-``--curve LABEL PATH [SEED]``: a ``curve.json`` (its teacher's batch is ``--batch-size``), or a results file and the
+``--curve LABEL PATH [SEED]``: a ``curve.json`` (its teacher's batch is the one its work dir's
+``teacher/checkpoint.pt`` trained with, else ``--batch-size``), or a results file and the
 training seed whose Decision Diffuser entry of ``--task`` holds the curve (its batch is the entry's), or, for a run
 not finished yet, whose ``in_progress`` record does (its batch is the record's, where it has one, else
 ``--batch-size``).
@@ -43,6 +44,11 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
     if seed is None:
         if not isinstance(payload, list):
             raise ValueError(f"{path}: a curve.json holds a list of points; give a training seed for a results file.")
+        teacher = path.parent / "teacher" / "checkpoint.pt"  # scores.py's work dir: the run's own batch
+        if teacher.is_file():
+            from torchrl_cplan.checkpoint import load_checkpoint
+
+            batch_size = load_checkpoint(teacher, require=("config",))["config"]["replay_buffer"]["batch_size"]
         return payload, batch_size
     entries = [
         e
@@ -93,7 +99,9 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--curve", nargs="+", action="append", required=True, metavar="LABEL PATH [SEED]")
     parser.add_argument("--task", default=None, help="the task of the results files' entries")
-    parser.add_argument("--batch-size", type=int, default=256, help="the teacher's batch for curve.json files")
+    parser.add_argument(
+        "--batch-size", type=int, default=256, help="the teacher's batch where the curve does not say it"
+    )
     parser.add_argument(
         "--line",
         nargs=2,

@@ -925,6 +925,16 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         ["--curve", "r", str(tmp_path / "scores.json"), "4", "--task", "hopper-medium-expert", "--out", str(out)]
     )["curves"]["r"]  # a record that carries its teacher's batch: that batch, not --batch-size
     assert small["points"][0]["samples"] == 10000 * 64
+    import torch
+
+    from torchrl_cplan.checkpoint import FORMAT
+
+    (tmp_path / "teacher").mkdir()  # a scores.py work dir: the curve's batch is the one its teacher trained with
+    torch.save(
+        {"format": FORMAT, "config": {"replay_buffer": {"batch_size": 32}}}, tmp_path / "teacher" / "checkpoint.pt"
+    )
+    beside = _load("training_curve").main(["--curve", "w", str(tmp_path / "curve.json"), "--out", str(out)])
+    assert beside["curves"]["w"]["points"][0]["samples"] == 10000 * 32
     with pytest.raises(ValueError, match=r"scores.json: 0 Decision Diffuser entries .* seed 1"):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
     with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
