@@ -153,6 +153,13 @@ def evaluated_with(summary: dict, overrides) -> bool:
     return all(o in summary.get("command", "") for o in overrides)
 
 
+def teacher_batch_size(checkpoint: Path) -> int:
+    """The batch a teacher checkpoint trained with (its resolved config's ``replay_buffer.batch_size``)."""
+    from torchrl_cplan.checkpoint import load_checkpoint
+
+    return int(load_checkpoint(checkpoint, require=("config",))["config"]["replay_buffer"]["batch_size"])
+
+
 def guidance_dir(prefix: Path, w: float) -> Path:
     """``prefix`` for the default w = 1 (the layout before guidance selection), ``prefix_w<w>`` otherwise."""
     return prefix if w == 1.0 else prefix.with_name(f"{prefix.name}_w{w:g}")
@@ -399,7 +406,6 @@ def record_progress(out: Path, task: str, seed: int, **stages) -> None:
 
 
 def run_task(task: str, seed: int, args) -> list[dict]:
-    from torchrl_cplan.checkpoint import load_checkpoint
     from torchrl_cplan.data import make_dataset
     from torchrl_cplan.data.generation.recipes import get_recipe
 
@@ -432,7 +438,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
-    teacher_batch = load_checkpoint(best_ckpt, require=("config",))["config"]["replay_buffer"]["batch_size"]
+    teacher_batch = teacher_batch_size(best_ckpt)
     out = Path(args.out)
     record_progress(
         out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"], teacher_batch_size=teacher_batch

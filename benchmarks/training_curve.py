@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
 from report import PAPER_SAMPLES  # noqa: E402
-from scores import chunk_rise, plateaued, run_name  # noqa: E402
+from scores import chunk_rise, plateaued, run_name, teacher_batch_size  # noqa: E402
 
 
 def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) -> tuple[list[dict], int]:
@@ -45,11 +45,7 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
         if not isinstance(payload, list):
             raise ValueError(f"{path}: a curve.json holds a list of points; give a training seed for a results file.")
         teacher = path.parent / "teacher" / "checkpoint.pt"  # scores.py's work dir: the run's own batch
-        if teacher.is_file():
-            from torchrl_cplan.checkpoint import load_checkpoint
-
-            batch_size = load_checkpoint(teacher, require=("config",))["config"]["replay_buffer"]["batch_size"]
-        return payload, batch_size
+        return payload, teacher_batch_size(teacher) if teacher.is_file() else batch_size
     entries = [
         e
         for e in payload.get("entries", [])
