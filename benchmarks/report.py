@@ -7,9 +7,10 @@
     python benchmarks/report.py --scores A.json B.json          # B's (task, training seed) runs replace A's
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
-episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed. The
-paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference only: ours are measured on
-D4RL-style data generated here on Gymnasium v5 and PointMaze.
+episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed, each
+with its standard error over its episodes (paired episode by episode where the entries kept their
+``episode_scores``). The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference
+only: ours are measured on D4RL-style data generated here on Gymnasium v5 and PointMaze.
 """
 
 from __future__ import annotations
@@ -73,8 +74,22 @@ def cell(entries: list[dict], planner: str, steps) -> list[dict]:
 PAPER_SAMPLES = 200_000 * 512  # the paper's teacher: 2e5 steps at batch 512
 
 
-def per_seed_gaps(rows: list[dict]) -> dict[int, float]:
-    """CP N=2 minus DD N=20 for every training seed that has both cells."""
+def seed_gap(cp: list[dict], dd: list[dict]) -> tuple[float, float]:
+    """CP N=2 minus DD N=20 of one training seed's cells, and its standard error: from the per-episode differences
+    (their std / sqrt(episodes)) where each cell is one evaluation that kept its episodes (``episode_scores``) on the
+    same evaluation seeds, so that episode i of both started from the same reset; else from the episodes as
+    independent, sqrt(std_cp^2 / n_cp + std_dd^2 / n_dd)."""
+    (m_cp, s_cp, n_cp), (m_dd, s_dd, n_dd) = pooled(cp), pooled(dd)
+    if len(cp) == len(dd) == 1 and cp[0].get("eval_seeds") is not None:
+        a, b = cp[0].get("episode_scores"), dd[0].get("episode_scores")
+        if a and b and len(a) == len(b) and cp[0]["eval_seeds"] == dd[0].get("eval_seeds"):
+            diffs = [x - y for x, y in zip(a, b)]
+            return m_cp - m_dd, statistics.pstdev(diffs) / math.sqrt(len(diffs))
+    return m_cp - m_dd, math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
+
+
+def per_seed_gaps(rows: list[dict]) -> dict[int, tuple[float, float]]:
+    """CP N=2 minus DD N=20 and its standard error (:func:`seed_gap`) for every training seed that has both cells."""
     gaps = {}
     for seed in sorted({s for e in rows for s in e["seeds"]}):
         cp, dd = (
@@ -82,20 +97,19 @@ def per_seed_gaps(rows: list[dict]) -> dict[int, float]:
             for key in (("consistency", 2), ("decision_diffuser", 20))
         )
         if cp and dd:
-            gaps[seed] = pooled(cp)[0] - pooled(dd)[0]
+            gaps[seed] = seed_gap(cp, dd)
     return gaps
 
 
 def gap_standard_error(rows: list[dict]) -> float:
     """The standard error of CP N=2 minus DD N=20: over the training seeds' gaps where there are several (sample
-    std / sqrt(seeds)), else from the episodes (sqrt(std_cp^2 / n_cp + std_dd^2 / n_dd), episodes independent)."""
-    gaps = list(per_seed_gaps(rows).values())
+    std / sqrt(seeds)), else the one seed's from its episodes (:func:`seed_gap`)."""
+    gaps = per_seed_gaps(rows)
     if len(gaps) >= 2:
-        return statistics.stdev(gaps) / math.sqrt(len(gaps))
-    (_, s_cp, n_cp), (_, s_dd, n_dd) = (
-        pooled(cell(rows, *key)) for key in (("consistency", 2), ("decision_diffuser", 20))
-    )
-    return math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
+        return statistics.stdev(g for g, _ in gaps.values()) / math.sqrt(len(gaps))
+    if gaps:
+        return next(iter(gaps.values()))[1]
+    return seed_gap(*(cell(rows, *key) for key in (("consistency", 2), ("decision_diffuser", 20))))[1]
 
 
 def samples_share(rows: list[dict]) -> str:
@@ -118,10 +132,11 @@ def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
         gaps = per_seed_gaps([e for e in entries if e["task"] == task])
         if len(gaps) < 2:
             continue
-        values = list(gaps.values())
-        per_seed = ", ".join(f"seed {s} {g:+.1f}" for s, g in gaps.items())
+        values = [g for g, _ in gaps.values()]
+        per_seed = ", ".join(f"seed {s} {g:+.1f} ± {se:.1f}" for s, (g, se) in gaps.items())
         lines.append(
-            f"\n{task}, CP2 − DD20 per training seed: {per_seed}; over the {len(values)} seeds "
+            f"\n{task}, CP2 − DD20 per training seed (± s.e. over its episodes): {per_seed}; "
+            f"over the {len(values)} seeds "
             f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)"
         )
     return lines

@@ -18,8 +18,9 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 5. behaviour cloning (TorchRL's ``BCLoss``, an MLP) on the same data for as many steps as the best teacher.
 
 Results are merged into ``benchmarks/results/scores.json`` as each (task, seed) finishes, with the command, the
-machine, the versions and the seeds. These are D4RL-style datasets generated on Gymnasium v5 and PointMaze, NOT
-the D4RL files: the paper's numbers are for reference only.
+machine, the versions and the seeds; every entry keeps its episodes' scores (``episode_scores``, ``eval_seeds``), so
+that the planners' episodes can still be paired when the run folder is gone. These are D4RL-style datasets
+generated on Gymnasium v5 and PointMaze, NOT the D4RL files: the paper's numbers are for reference only.
 
     nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
     python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
@@ -302,10 +303,22 @@ def student_root(work: Path, teacher_checkpoint: Path, teacher_step: int) -> Pat
     return work / f"from_teacher_step{teacher_step}"
 
 
-def _finished(r: dict) -> dict:
+def episodes_of(task: str, r: dict) -> dict:
+    """An evaluation's episodes, kept beside its mean: ``episode_scores`` (the normalised score of every episode, in
+    the evaluation's order) and ``eval_seeds``, so that two planners' episodes can be paired after the run folder is
+    gone (:func:`report.seed_gap`)."""
+    import numpy as np
+
+    from torchrl_cplan.data import normalized_score
+
+    scores = normalized_score(task, r["returns"], r.get("reference_scores"))
+    return {"episode_scores": [round(float(x), 3) for x in np.atleast_1d(scores)], "eval_seeds": r["seeds"]}
+
+
+def _finished(task: str, r: dict) -> dict:
     """One final evaluation's row, as :func:`record_progress` keeps it."""
     keys = ("num_steps", "guidance_scale", "times", "normalized_score_mean", "normalized_score_std", "episodes")
-    return {"planner": planner_of(r), **{k: r.get(k) for k in keys}}
+    return {"planner": planner_of(r), **{k: r.get(k) for k in keys}, **episodes_of(task, r)}
 
 
 def _score(results: list[dict], seed: int) -> dict:
@@ -510,7 +523,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     results = []
     for checkpoint, out_dir, cps, dds, w, t in finals:
         results += evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
-        record_progress(out, task, seed, evaluations=[_finished(r) for r in results])
+        record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
         results += evaluate(
             student_ckpt,
@@ -524,7 +537,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             times=times,
             overrides=("planner.consistency_function=[ode,ode]", "planner.ode_steps=1"),
         )
-        record_progress(out, task, seed, evaluations=[_finished(r) for r in results])
+        record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
@@ -552,6 +565,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "stopped": stops,
             # the teacher's denoiser takes the student's pick (w and times) as it is
             "guidance_selection": selection[r["method"]] if planner_of(r) != "teacher_denoiser" else [],
+            **episodes_of(task, r),
         }
         for r in results
     ]
@@ -564,6 +578,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "seeds": [seed],
             "ms_per_action": None,
             "teacher_steps": best["step"],
+            **episodes_of(task, {"returns": bc["returns"], "seeds": [seed]}),  # (its reset seed: the training seed)
         }
     )
     for e in entries:

@@ -131,13 +131,52 @@ def test_report_pools_seeds_exactly():
     assert f"| {cp2 - dd20:+.1f} ± {se:.1f} | {cp2 - bc:+.1f} |" in row
     assert "| 0,1 | 9000 / 6000 | 2.2% |" in row and "111.8 / 107.5 / 52.5" in row  # 9000 x 256 / (2e5 x 512)
     assert "D4RL-style" in text
+    ses = [  # no episode_scores kept: each seed's gap has the independent episodes' standard error
+        np.sqrt(episodes[("consistency", 2)][s].var() / 20 + episodes[("decision_diffuser", 20)][s].var() / 20)
+        for s in (0, 1)
+    ]
     assert (
-        f"hopper-medium-expert, CP2 − DD20 per training seed: seed 0 {gaps[0]:+.1f}, seed 1 {gaps[1]:+.1f}; "
-        f"over the 2 seeds {np.mean(gaps):+.1f} ± {np.std(gaps, ddof=1):.1f}"
+        f"hopper-medium-expert, CP2 − DD20 per training seed (± s.e. over its episodes): seed 0 {gaps[0]:+.1f} ± "
+        f"{ses[0]:.1f}, seed 1 {gaps[1]:+.1f} ± {ses[1]:.1f}; over the 2 seeds {np.mean(gaps):+.1f} ± "
+        f"{np.std(gaps, ddof=1):.1f}"
     ) in text
     one_seed = [e for e in payload["entries"] if e["seeds"] == [0]]  # one seed: the episodes' standard error
-    cp, dd = episodes[("consistency", 2)][0], episodes[("decision_diffuser", 20)][0]
-    assert report.gap_standard_error(one_seed) == pytest.approx(np.sqrt(cp.var() / 20 + dd.var() / 20))
+    assert report.gap_standard_error(one_seed) == pytest.approx(ses[0])
+
+
+def test_report_pairs_episodes_kept_on_the_same_seeds():
+    """Kept episodes on the same evaluation seeds: the gap's standard error is the per-episode differences' (far
+    below the independent one when the planners' episodes move together); other seeds or counts: independent."""
+    import numpy as np
+
+    report = _load("report")
+    rng = np.random.default_rng(1)
+    start = rng.normal(80, 20, size=30)  # what each reset makes of an episode, shared by both planners
+    dd, cp = start + rng.normal(0, 2, size=30), start + 1.0 + rng.normal(0, 2, size=30)
+
+    def entry(planner, steps, scores, eval_seeds):
+        return {
+            "task": "hopper-medium-expert",
+            "planner": planner,
+            "steps": steps,
+            "seeds": [0],
+            "normalized_score_mean": float(scores.mean()),
+            "normalized_score_std": float(scores.std()),
+            "episodes": len(scores),
+            "episode_scores": scores.tolist(),
+            "eval_seeds": eval_seeds,
+        }
+
+    rows = [entry("consistency", 2, cp, [0]), entry("decision_diffuser", 20, dd, [0])]
+    gap, se = report.seed_gap(rows[:1], rows[1:])
+    assert gap == pytest.approx(cp.mean() - dd.mean())
+    assert se == pytest.approx((cp - dd).std() / np.sqrt(30))
+    independent = np.sqrt(cp.var() / 30 + dd.var() / 30)
+    assert se < independent / 3 and report.gap_standard_error(rows) == pytest.approx(se)
+    other_seed = [rows[0], entry("decision_diffuser", 20, dd, [1])]
+    assert report.seed_gap(other_seed[:1], other_seed[1:])[1] == pytest.approx(independent)
+    fewer = [rows[0], entry("decision_diffuser", 20, dd[:20], [0])]
+    assert report.seed_gap(fewer[:1], fewer[1:])[1] == pytest.approx(np.sqrt(cp.var() / 30 + dd[:20].var() / 20))
 
 
 def test_report_names_explicit_consistency_times():
@@ -312,6 +351,9 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
             "command",
         } <= set(e)
         assert e["episodes"] == 2 and e["seeds"] == [0]
+        # every episode kept (for pairing the planners' episodes later), its mean the entry's
+        assert len(e["episode_scores"]) == 2 and e["eval_seeds"] == [0]
+        assert sum(e["episode_scores"]) / 2 == pytest.approx(e["normalized_score_mean"], abs=1e-3)
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [4]
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
