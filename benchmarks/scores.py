@@ -15,7 +15,8 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 4. the evaluation on seed 0 (not the seed that picked the checkpoints): Decision Diffuser N = 20 from the best
    teacher and the consistency planner N = 1 and 2 from the best student, ``--episodes`` episodes (on
    ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``: the paper's Figure 2);
-5. behaviour cloning (TorchRL's ``BCLoss``, an MLP) on the same data for as many steps as the best teacher.
+5. behaviour cloning (TorchRL's ``BCLoss``, an MLP) on the same data for as many steps as the best teacher,
+   scored on the planners' episodes of seed 0.
 
 Results are merged into ``benchmarks/results/scores.json`` as each (task, seed) finishes, with the command, the
 machine, the versions and the seeds; every entry keeps its episodes' scores (``episode_scores``, ``eval_seeds``), so
@@ -341,7 +342,11 @@ def behaviour_cloning(
     out: Path,
     max_episode_steps: int | None = None,
     num_envs: int = 20,
+    eval_seed: int = 0,
 ) -> dict:
+    """Behaviour cloning trained with ``seed`` for ``steps`` steps on the checkpoint's dataset, scored on ``episodes``
+    episodes of ``eval_seed`` (the planners' evaluation seed: episode i starts from the reset theirs does), cached in
+    ``out``."""
     import numpy as np
     import torch
 
@@ -353,7 +358,8 @@ def behaviour_cloning(
     from bc import train_bc
 
     cached = json.loads(out.read_text()) if out.is_file() else None
-    if cached is not None and cached.get("steps_trained") == steps and cached.get("episodes") == episodes:
+    same = (cached or {}).get("eval_seeds", [seed]) == [eval_seed]  # (files before eval_seeds: the training seed)
+    if same and cached.get("steps_trained") == steps and cached.get("episodes") == episodes:
         return cached  # (trained for as many steps as the best teacher: a new best trains it again)
     torch.manual_seed(seed)
     ckpt = load_checkpoint(checkpoint, require=("dataset", "normalizer"))
@@ -373,7 +379,7 @@ def behaviour_cloning(
     returns, start = [], time.perf_counter()
     num_envs = min(episodes, num_envs)
     with eval_env(ds, num_envs=num_envs, max_episode_steps=max_episode_steps) as env:
-        env.set_seed(seed)
+        env.set_seed(eval_seed)
         while len(returns) < episodes:
             with torch.no_grad():
                 rollout = env.rollout(max_steps, policy, break_when_any_done=False)
@@ -386,6 +392,7 @@ def behaviour_cloning(
         "return_mean": float(returns.mean()),
         "returns": returns.tolist(),
         "episodes": int(episodes),
+        "eval_seeds": [int(eval_seed)],
         "steps_trained": int(steps),
         "wall_s": time.perf_counter() - start,
     }
@@ -542,6 +549,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
     )
+    bc_episodes = episodes_of(task, {"returns": bc["returns"], "seeds": bc.get("eval_seeds", [seed])})
+    keys = ("normalized_score_mean", "normalized_score_std", "episodes")
+    record_progress(out, task, seed, behaviour_cloning={**{k: bc[k] for k in keys}, **bc_episodes})
     stops = {
         stage: ("plateau" if args.until_plateau and plateaued(c) else "cap")
         for stage, c in (("teacher", curve), ("student", distill_curve))
@@ -578,7 +588,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "seeds": [seed],
             "ms_per_action": None,
             "teacher_steps": best["step"],
-            **episodes_of(task, {"returns": bc["returns"], "seeds": [seed]}),  # (its reset seed: the training seed)
+            **bc_episodes,
         }
     )
     for e in entries:

@@ -814,6 +814,20 @@ def test_scores_records_finished_stages_until_the_entries_land(tmp_path, monkeyp
     assert runs == [("hopper-medium", [0]), ("hopper-medium-expert", [3])]
 
 
+def test_behaviour_cloning_cache_is_kept_only_for_the_planners_evaluation_seed(tmp_path):
+    """A cached result scored on the evaluation seed is kept for any training seed; one from before ``eval_seeds``
+    was recorded (scored on the training seed) is kept only where that was the evaluation seed."""
+    scores = _load("scores")
+    out, missing = tmp_path / "bc.json", tmp_path / "no_checkpoint.pt"
+    cached = {"steps_trained": 10, "episodes": 2, "returns": [1.0, 2.0], "normalized_score_mean": 0.0}
+    out.write_text(json.dumps({**cached, "eval_seeds": [0]}))
+    assert scores.behaviour_cloning("hopper-medium", 1, 10, missing, 2, out)["eval_seeds"] == [0]
+    out.write_text(json.dumps(cached))  # an old file of training seed 0: scored on seed 0, kept
+    assert scores.behaviour_cloning("hopper-medium", 0, 10, missing, 2, out)["returns"] == [1.0, 2.0]
+    with pytest.raises(FileNotFoundError, match="no_checkpoint"):  # of training seed 1: scored again
+        scores.behaviour_cloning("hopper-medium", 1, 10, missing, 2, out)
+
+
 def test_scores_eval_args_reach_every_evaluation_and_its_cache(tmp_path, monkeypatch):
     """--eval-args go on every evaluate.py command; a cached result evaluated without them is evaluated again."""
     import argparse
