@@ -358,8 +358,12 @@ def behaviour_cloning(
     from bc import train_bc
 
     cached = json.loads(out.read_text()) if out.is_file() else None
-    same = (cached or {}).get("eval_seeds", [seed]) == [eval_seed]  # (files before eval_seeds: the training seed)
-    if same and cached.get("steps_trained") == steps and cached.get("episodes") == episodes:
+    if (
+        cached is not None
+        and cached.get("eval_seeds", [seed]) == [eval_seed]  # (files before eval_seeds: scored on the training seed)
+        and cached.get("steps_trained") == steps
+        and cached.get("episodes") == episodes
+    ):
         return cached  # (trained for as many steps as the best teacher: a new best trains it again)
     torch.manual_seed(seed)
     ckpt = load_checkpoint(checkpoint, require=("dataset", "normalizer"))
