@@ -89,6 +89,7 @@ def train(cfg: DictConfig) -> str:
         tr = resume["training"]
         loss_module.load_state_dict(tr["loss"])
         ema.load_state_dict(tr["ema"])
+        ema.decay = float(cfg.optim.ema_decay)  # the config's decay from here on (its default: the same)
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

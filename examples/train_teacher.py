@@ -109,6 +109,7 @@ def train(cfg: DictConfig) -> str:
         load_state(inverse_dynamics, tr["inverse_dynamics"], "raw inverse dynamics", cfg.checkpoint.path)
         for name, ema in emas.items():
             ema.load_state_dict(tr["ema"][name])
+            ema.decay = float(cfg.optim.ema_decay)  # the config's decay from here on (its default: the same)
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

@@ -424,6 +424,21 @@ class TestResume:
         distill.train(compose("distill", [*common, f"run_dir={tmp_path}/d2", "replay_buffer.start_share=0.25"]))
         assert seen == [{"start_steps": 5, "start_share": 0.5}, {"start_steps": 5, "start_share": 0.25}]
 
+    def test_resume_takes_the_configs_ema_decay(self, datasets, tmp_path):
+        """A resumed run averages with ``optim.ema_decay`` as given now (the checkpoint stores the old one)."""
+        import train_teacher
+
+        base = [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", f"run_dir={tmp_path}"]
+        train_teacher.train(compose("train_teacher", [*base, "train.steps=1", "optim.ema_decay=0.9"]))
+        train_teacher.train(
+            compose("train_teacher", [*base, "train.steps=2", "checkpoint.resume=true", "optim.ema_decay=0.5"])
+        )
+        ema = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["training"]["ema"]
+        assert {name: state["_extra_state"]["decay"] for name, state in ema.items()} == {
+            "teacher": 0.5,
+            "inverse_dynamics": 0.5,
+        }
+
     def test_resume_without_checkpoint_fails(self, datasets, tmp_path):
         import train_teacher
 

@@ -53,7 +53,7 @@ optim:
   decay_steps: null        # null: constant after the warm-up; else a cosine to min_lr at this step (not the run length)
   min_lr: 0.0
   grad_clip: 1.0      # max global gradient norm (null: no clipping)
-  ema_decay: 0.999  # EMA of the weights used for sampling (0: raw weights)
+  ema_decay: 0.999  # EMA of the weights used for sampling (0: raw weights; a resume takes this value)
 
 train:
   steps: 200000
