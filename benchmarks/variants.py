@@ -7,8 +7,9 @@ checkpoint, the distillation's settings (distance, weighting, learning rate, ste
 Decision Diffuser rows and the teacher's settings (steps, learning rate and its schedule, EMA, batch, seed).
 ``--teacher-eval`` adds the Decision Diffuser rows of one evaluation as the students' reference. Every variant must
 be of one stage and scored on the same episodes (evaluation seeds and count), or the script stops; each row after
-the first variant's carries its difference to that variant's row of the same planner and N, with the standard
-error of independent episodes.
+the first variant's carries its difference to that variant's row of the same planner and N, with its standard
+error: over the per-episode differences where both evaluations kept their returns (episode i of both starts from
+the same reset), else of independent episodes.
 
     python benchmarks/variants.py --teacher-eval runs/scores/hopper-medium-expert/seed0/eval_dd_step9000/results.json \\
         --variant "l2, lr 3e-4" runs/scores_l2/.../eval_cp_step2000/results.json runs/scores_l2/.../step2000.pt \\
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 
@@ -98,6 +100,15 @@ def _display(path: str | Path) -> str:
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
+def episode_scores(r: dict) -> list[float] | None:
+    """Every episode's normalised score, in the evaluation's order, where the results row kept its returns and the
+    references it normalised with (``evaluate.py`` since it records ``reference_scores``)."""
+    if not r.get("returns") or r.get("reference_scores") is None:
+        return None
+    low, high = r["reference_scores"]
+    return [round(100.0 * (x - low) / (high - low), 3) for x in r["returns"]]
+
+
 def rows(summary: dict, method: str) -> list[dict]:
     return [
         {
@@ -107,10 +118,22 @@ def rows(summary: dict, method: str) -> list[dict]:
             "normalized_score_stderr": r["normalized_score_std"] / r["episodes"] ** 0.5,
             **({"times": r["times"]} if r.get("times") is not None else {}),
             **({"guidance_scale": r["guidance_scale"]} if r.get("guidance_scale") is not None else {}),
+            **({"episode_scores": episode_scores(r)} if episode_scores(r) is not None else {}),
         }
         for r in summary["results"]
         if r["method"] == method
     ]
+
+
+def difference_stderr(e: dict, ref: dict) -> tuple[float, bool]:
+    """The standard error of ``e``'s mean minus ``ref``'s, and whether it is paired: over the per-episode
+    differences (their std / sqrt(episodes)) where both kept their episodes (the variants share the evaluation
+    seeds, so episode i of both started from the same reset), else from the episodes as independent."""
+    a, b = e.get("episode_scores"), ref.get("episode_scores")
+    if a and b and len(a) == len(b):
+        diffs = [x - y for x, y in zip(a, b)]
+        return statistics.pstdev(diffs) / math.sqrt(len(diffs)), True
+    return math.hypot(e["normalized_score_stderr"], ref["normalized_score_stderr"]), False
 
 
 def collect(variants: list[tuple[str, str, str]], teacher_eval: str | None) -> dict:
@@ -151,7 +174,7 @@ def collect(variants: list[tuple[str, str, str]], teacher_eval: str | None) -> d
         ref = first.get((e["planner"], e["steps"]))
         if ref is not None and e is not ref:
             e["minus_first"] = e["normalized_score_mean"] - ref["normalized_score_mean"]
-            e["minus_first_stderr"] = math.hypot(e["normalized_score_stderr"], ref["normalized_score_stderr"])
+            e["minus_first_stderr"], e["minus_first_paired"] = difference_stderr(e, ref)
     teachers = sorted({e.get("teacher_checkpoint", e["checkpoint"]) for e in entries})
     return {
         "stage": stages.pop(),
@@ -181,7 +204,8 @@ def main(argv=None) -> dict:
     for e in payload["entries"]:
         steps = e.get("distill_steps", e.get("teacher_steps"))
         planner = "CP" if e["planner"] == "consistency" else "DD"
-        diff = f", {e['minus_first']:+.1f} ± {e['minus_first_stderr']:.1f}" if "minus_first" in e else ""
+        paired = " paired" if e.get("minus_first_paired") else ""
+        diff = f", {e['minus_first']:+.1f} ± {e['minus_first_stderr']:.1f}{paired}" if "minus_first" in e else ""
         print(
             f"{e['variant']:60s} {steps:6d} {planner} N={e['steps']}: "
             f"{e['normalized_score_mean']:5.1f} ± {e['normalized_score_stderr']:4.1f} (s.e.){diff}"

@@ -646,8 +646,27 @@ def test_variants_table_of_teachers_with_differences(tmp_path):
     assert first["planner"] == "decision_diffuser" and "minus_first" not in first
     assert second["minus_first"] == pytest.approx(10.0)
     assert second["minus_first_stderr"] == pytest.approx(math.hypot(30.0, 40.0) / 50**0.5)
+    assert second["minus_first_paired"] is False  # no returns kept: the episodes as independent
     with pytest.raises(ValueError, match="students' reference"):
         variants.collect([("constant", str(results("ra", a, 70.0, 30.0)), str(a))], str(results("rb", b, 1.0, 1.0)))
+
+    def kept(name, checkpoint, returns):  # the same 4 resets: the second variant gains 10, 30, 10, 30 (return units)
+        path = results(name, checkpoint, 0.0, 0.0)
+        summary = json.loads(path.read_text())
+        summary["results"][0].update(returns=returns, reference_scores=[0.0, 200.0], episodes=4)
+        path.write_text(json.dumps(summary))
+        return str(path)
+
+    first, second = variants.collect(
+        [
+            ("constant", kept("ka", a, [100, 50, 150, 20]), str(a)),
+            ("cosine", kept("kb", b, [110, 80, 160, 50]), str(b)),
+        ],
+        None,
+    )["entries"]
+    assert first["episode_scores"] == [50.0, 25.0, 75.0, 10.0]
+    assert second["minus_first_paired"] is True
+    assert second["minus_first_stderr"] == pytest.approx(5.0 / 2)  # differences 5, 15, 5, 15: std 5, sqrt(4) = 2
 
 
 def test_train_throughput_smoke(tmp_path, monkeypatch):
