@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from torchrl_cplan._io import atomic_write  # noqa: E402
 
+from _common import paired_stderr  # noqa: E402
 from scores import preset_of  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,11 +81,14 @@ def seed_gap(cp: list[dict], dd: list[dict]) -> tuple[float, float]:
     same evaluation seeds, so that episode i of both started from the same reset; else from the episodes as
     independent, sqrt(std_cp^2 / n_cp + std_dd^2 / n_dd)."""
     (m_cp, s_cp, n_cp), (m_dd, s_dd, n_dd) = pooled(cp), pooled(dd)
-    if len(cp) == len(dd) == 1 and cp[0].get("eval_seeds") is not None:
-        a, b = cp[0].get("episode_scores"), dd[0].get("episode_scores")
-        if a and b and len(a) == len(b) and cp[0]["eval_seeds"] == dd[0].get("eval_seeds"):
-            diffs = [x - y for x, y in zip(a, b)]
-            return m_cp - m_dd, statistics.pstdev(diffs) / math.sqrt(len(diffs))
+    if (
+        len(cp) == len(dd) == 1
+        and cp[0].get("eval_seeds") is not None
+        and cp[0]["eval_seeds"] == dd[0].get("eval_seeds")
+    ):
+        se = paired_stderr(cp[0].get("episode_scores"), dd[0].get("episode_scores"))
+        if se is not None:
+            return m_cp - m_dd, se
     return m_cp - m_dd, math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
 
 

@@ -24,13 +24,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import header, write_json  # noqa: E402
+from _common import header, paired_stderr, write_json  # noqa: E402
 
 SCORE_KEYS = ("normalized_score_mean", "normalized_score_std", "episodes", "seeds")
 
@@ -103,36 +102,40 @@ def _display(path: str | Path) -> str:
 def episode_scores(r: dict) -> list[float] | None:
     """Every episode's normalised score, in the evaluation's order, where the results row kept its returns and the
     references it normalised with (``evaluate.py`` since it records ``reference_scores``)."""
+    from torchrl_cplan.data import normalized_score
+
     if not r.get("returns") or r.get("reference_scores") is None:
         return None
-    low, high = r["reference_scores"]
-    return [round(100.0 * (x - low) / (high - low), 3) for x in r["returns"]]
+    return [round(float(x), 3) for x in normalized_score(None, r["returns"], r["reference_scores"])]
 
 
 def rows(summary: dict, method: str) -> list[dict]:
-    return [
-        {
+    found = []
+    for r in summary["results"]:
+        if r["method"] != method:
+            continue
+        row = {
             "planner": {"cp": "consistency", "dd": "decision_diffuser"}[r["method"]],
             "steps": r["num_steps"],
             **{k: r[k] for k in SCORE_KEYS},
             "normalized_score_stderr": r["normalized_score_std"] / r["episodes"] ** 0.5,
-            **({"times": r["times"]} if r.get("times") is not None else {}),
-            **({"guidance_scale": r["guidance_scale"]} if r.get("guidance_scale") is not None else {}),
-            **({"episode_scores": episode_scores(r)} if episode_scores(r) is not None else {}),
         }
-        for r in summary["results"]
-        if r["method"] == method
-    ]
+        optional = {
+            "times": r.get("times"),
+            "guidance_scale": r.get("guidance_scale"),
+            "episode_scores": episode_scores(r),
+        }
+        found.append({**row, **{k: v for k, v in optional.items() if v is not None}})
+    return found
 
 
 def difference_stderr(e: dict, ref: dict) -> tuple[float, bool]:
     """The standard error of ``e``'s mean minus ``ref``'s, and whether it is paired: over the per-episode
-    differences (their std / sqrt(episodes)) where both kept their episodes (the variants share the evaluation
-    seeds, so episode i of both started from the same reset), else from the episodes as independent."""
-    a, b = e.get("episode_scores"), ref.get("episode_scores")
-    if a and b and len(a) == len(b):
-        diffs = [x - y for x, y in zip(a, b)]
-        return statistics.pstdev(diffs) / math.sqrt(len(diffs)), True
+    differences where both kept their episodes (the variants share the evaluation seeds, so episode i of both
+    started from the same reset), else from the episodes as independent."""
+    se = paired_stderr(e.get("episode_scores"), ref.get("episode_scores"))
+    if se is not None:
+        return se, True
     return math.hypot(e["normalized_score_stderr"], ref["normalized_score_stderr"]), False
 
 
