@@ -248,32 +248,46 @@ def train_in_chunks(
     log: Path,
     until_plateau: bool = False,
     fit=None,
+    start: int = 0,
 ) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
     ``episodes`` episodes (a point scored on another count is scored again). With ``until_plateau``, stop after
     the first chunk that :func:`plateaued` (``total`` is then the cap). ``fit(k) -> dict``, where given, adds the
     run's training fit at step ``k`` to its point (:func:`training_fit`), which the rule then reads too.
+    ``start``: a run that already stands at that step (copied from elsewhere, or resumed under another setting):
+    the chunks are ``start, start + every, ...``, the first one its checkpoint at ``start``, scored as the others.
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
     """
+    if not 0 <= start < total:
+        raise ValueError(f"{name}: the run's start step {start} must be in [0, {total}) (the step cap)")
+
+    def on_grid(point: dict) -> bool:
+        return point["step"] >= start and (point["step"] - start) % every == 0
+
     curve = load_json(curve_file, [])
-    for target in range(every, total + 1, every):
+    for target in range(start or every, total + 1, every):
         kept = checkpoint.with_name(f"step{target}.pt")
         point = next((c for c in curve if c["step"] == target), None)
         if not kept.is_file():
             done = step_of(checkpoint)
+            if target == start and done != start:
+                raise FileNotFoundError(
+                    f"{name}: the run should stand at step {start} (its start) but {kept} does not exist and "
+                    f"{checkpoint} is at step {done}"
+                )
             if done > target:
                 raise RuntimeError(
                     f"{checkpoint} ({name}) is at step {done}, past the chunk boundary {target} with "
                     f"no {kept.name}: rerun with the chunk size that wrote it, or a new --work-dir"
                 )
-            start = time.perf_counter()
+            began = time.perf_counter()
             if done < target:
                 run([*cmd, f"train.steps={target}", f"checkpoint.resume={str(checkpoint.is_file()).lower()}"], log)
             shutil.copyfile(checkpoint, kept)
-            point = {"step": target, "train_wall_s": time.perf_counter() - start if done < target else None}
+            point = {"step": target, "train_wall_s": time.perf_counter() - began if done < target else None}
             curve = [c for c in curve if c["step"] != target] + [point]
         elif point is None:
             point = {"step": target, "train_wall_s": None}
@@ -284,10 +298,10 @@ def train_in_chunks(
             point.update(fit(target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
-        done_curve = [c for c in curve if c["step"] <= target and c["step"] % every == 0]
+        done_curve = [c for c in curve if c["step"] <= target and on_grid(c)]
         if until_plateau and plateaued(done_curve):
             return done_curve
-    return [c for c in curve if c["step"] <= total and c["step"] % every == 0]
+    return [c for c in curve if c["step"] <= total and on_grid(c)]
 
 
 def student_root(work: Path, teacher_checkpoint: Path, teacher_step: int) -> Path:
@@ -459,6 +473,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         log,
         args.until_plateau,
         fit=lambda k: training_fit(teacher.parent, k, min(1000, args.eval_every)),
+        start=args.teacher_from,
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
@@ -723,6 +738,15 @@ def main(argv=None):
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds (default: per task)")
     parser.add_argument("--teacher-steps", type=int, default=9000)
     parser.add_argument("--eval-every", type=int, default=3000)
+    parser.add_argument(
+        "--teacher-from",
+        type=int,
+        default=0,
+        metavar="STEP",
+        help="the teacher run in --work-dir already stands at STEP (copied from another run, or resumed under "
+        "another setting, e.g. optim.ema_decay): its chunks are STEP, STEP + --eval-every, ... up to "
+        "--teacher-steps, the first one its checkpoint at STEP (teacher/step<STEP>.pt or checkpoint.pt)",
+    )
     parser.add_argument("--distill-steps", type=int, default=6000)
     parser.add_argument(
         "--until-plateau",
@@ -885,6 +909,7 @@ def main(argv=None):
                 "preset",
                 "teacher_steps",
                 "eval_every",
+                "teacher_from",
                 "distill_steps",
                 "until_plateau",
                 "distill_eval_every",

@@ -525,6 +525,36 @@ def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
     assert [c["denoising_mse"] for c in json.loads((tmp_path / "c.json").read_text())] == [1.0, 0.5, 1 / 3, 0.25]
 
 
+def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch):
+    """``start``: a run copied at step 2 is chunked 2, 3, 4 (its own checkpoint the first point, never retrained
+    from 0); the plateau rule compares 3 with 2; a run that is not at its start step is an error naming both."""
+    scores = _load("scores")
+    monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
+    by_step = {2: 30.0, 3: 30.5, 4: 60.0}
+    scored = []
+
+    def score(kept, k):
+        scored.append((kept.name, int(kept.read_text())))
+        return {"normalized_score_mean": by_step[k], "normalized_score_std": 1.0, "episodes": 4}
+
+    def chunks(name, until_plateau, at=2, start=2):
+        ckpt = tmp_path / name / "checkpoint.pt"
+        ckpt.parent.mkdir()
+        ckpt.write_text(str(at))
+        trainer = f"import sys, pathlib; pathlib.Path({str(ckpt)!r}).write_text(sys.argv[1].split('=')[1])"
+        cmd = [sys.executable, "-c", trainer]
+        curve_file, log = tmp_path / f"{name}.json", tmp_path / f"{name}.log"
+        return scores.train_in_chunks("t", cmd, ckpt, 1, 4, curve_file, score, 4, log, until_plateau, start=start)
+
+    assert [c["step"] for c in chunks("a", False)] == [2, 3, 4]
+    assert scored == [("step2.pt", 2), ("step3.pt", 3), ("step4.pt", 4)]
+    assert [c["step"] for c in chunks("b", True)] == [2, 3]  # 30 -> 30.5 is within sqrt(2 / 4)
+    with pytest.raises(FileNotFoundError, match="stand at step 2.*at step 1"):
+        chunks("c", False, at=1)
+    with pytest.raises(ValueError, match="start step 4 must be in"):
+        chunks("d", False, at=4, start=4)
+
+
 def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
     from torchrl_cplan.checkpoint import save_checkpoint
 

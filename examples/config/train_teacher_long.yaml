@@ -4,6 +4,8 @@
 # resumable; benchmarks/scores.py --until-plateau stops each stage on the evaluation seed). Float32: at 20k teacher
 # steps hopper-medium-expert seed 0 scored DD N = 20 91.4 in float32 and 42.1 with train.amp=true (bf16 autocast,
 # 1.2-1.3x faster here), 50 episodes each, at equal training loss (docs/results.md).
+# EMA 0.9995 per step (a 2,000-step average, Decision Diffuser's 0.995 every 10 steps): on the same weights the
+# earlier 0.995 (200 steps) scored 22.4 ± 4.6 lower at 34k steps, 50 episodes (docs/results.md, 2026-12-22).
 #   python examples/train_teacher.py --config-name train_teacher_long env=hopper-medium-expert
 #   python examples/train_teacher.py --config-name train_teacher_long run_dir=runs/teacher/X checkpoint.resume=true
 defaults:
@@ -55,7 +57,7 @@ optim:
   decay_steps: null        # null: constant after the warm-up; else a cosine to min_lr at this step (not the run length)
   min_lr: 0.0
   grad_clip: 1.0      # max global gradient norm (null: no clipping)
-  ema_decay: 0.995  # EMA of the weights used for sampling (0: raw weights; a resume takes this value)
+  ema_decay: 0.9995 # EMA of the sampling weights, a 2,000-step average (0: raw weights; a resume takes this value)
 
 train:
   steps: 40000
