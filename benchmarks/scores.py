@@ -249,6 +249,7 @@ def train_in_chunks(
     until_plateau: bool = False,
     fit=None,
     start: int = 0,
+    on_point=None,
 ) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
@@ -257,6 +258,8 @@ def train_in_chunks(
     run's training fit at step ``k`` to its point (:func:`training_fit`), which the rule then reads too.
     ``start``: a run that already stands at that step (copied from elsewhere, or resumed under another setting):
     the chunks are ``start, start + every, ...``, the first one its checkpoint at ``start``, scored as the others.
+    ``on_point(curve)``, where given, is called with the curve so far after each point is scored (the pipeline puts
+    it in the results file at once: a run folder can be lost with its machine before the stage ends).
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
@@ -298,6 +301,8 @@ def train_in_chunks(
             point.update(fit(target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
+        if on_point is not None:
+            on_point([c for c in curve if c["step"] <= target and on_grid(c)])
         done_curve = [c for c in curve if c["step"] <= target and on_grid(c)]
         if until_plateau and plateaued(done_curve):
             return done_curve
@@ -458,6 +463,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
 
     # 2. the teacher, chunk by chunk, each chunk scored with DD N = 20 (score against training time)
     teacher = work / "teacher" / "checkpoint.pt"
+    out = Path(args.out)
     curve = train_in_chunks(
         "teacher",
         [*stage_command("train_teacher", args.preset), *data, *common, f"run_dir={teacher.parent}", *args.teacher_args],
@@ -474,11 +480,11 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.until_plateau,
         fit=lambda k: training_fit(teacher.parent, k, min(1000, args.eval_every)),
         start=args.teacher_from,
+        on_point=lambda points: record_progress(out, task, seed, score_vs_teacher_steps=points),
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
     teacher_batch = teacher_batch_size(best_ckpt)
-    out = Path(args.out)
     record_progress(
         out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"], teacher_batch_size=teacher_batch
     )
@@ -517,6 +523,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.student_curve_episodes,
         log,
         args.until_plateau,
+        on_point=lambda points: record_progress(out, task, seed, score_vs_distill_steps=points),
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
     record_progress(out, task, seed, score_vs_distill_steps=distill_curve, distill_steps=best_student["step"])

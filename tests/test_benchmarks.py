@@ -527,7 +527,8 @@ def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
 
 def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch):
     """``start``: a run copied at step 2 is chunked 2, 3, 4 (its own checkpoint the first point, never retrained
-    from 0); the plateau rule compares 3 with 2; a run that is not at its start step is an error naming both."""
+    from 0); the plateau rule compares 3 with 2; a run that is not at its start step is an error naming both.
+    ``on_point`` sees the curve after every scored point, the points on the chunk grid only."""
     scores = _load("scores")
     monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
     by_step = {2: 30.0, 3: 30.5, 4: 60.0}
@@ -544,10 +545,15 @@ def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch)
         trainer = f"import sys, pathlib; pathlib.Path({str(ckpt)!r}).write_text(sys.argv[1].split('=')[1])"
         cmd = [sys.executable, "-c", trainer]
         curve_file, log = tmp_path / f"{name}.json", tmp_path / f"{name}.log"
-        return scores.train_in_chunks("t", cmd, ckpt, 1, 4, curve_file, score, 4, log, until_plateau, start=start)
+        return scores.train_in_chunks(
+            "t", cmd, ckpt, 1, 4, curve_file, score, 4, log, until_plateau, start=start, on_point=seen.append
+        )
 
+    seen = []
     assert [c["step"] for c in chunks("a", False)] == [2, 3, 4]
     assert scored == [("step2.pt", 2), ("step3.pt", 3), ("step4.pt", 4)]
+    assert [[c["step"] for c in curve] for curve in seen] == [[2], [2, 3], [2, 3, 4]]
+    assert seen[-1][-1]["normalized_score_mean"] == 60.0
     assert [c["step"] for c in chunks("b", True)] == [2, 3]  # 30 -> 30.5 is within sqrt(2 / 4)
     with pytest.raises(FileNotFoundError, match="stand at step 2.*at step 1"):
         chunks("c", False, at=1)
