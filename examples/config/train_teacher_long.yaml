@@ -5,7 +5,8 @@
 # steps hopper-medium-expert seed 0 scored DD N = 20 91.4 in float32 and 42.1 with train.amp=true (bf16 autocast,
 # 1.2-1.3x faster here), 50 episodes each, at equal training loss (docs/results.md).
 # EMA 0.9995 per step (a 2,000-step average, Decision Diffuser's 0.995 every 10 steps): on the same weights the
-# earlier 0.995 (200 steps) scored 22.4 ± 4.6 lower at 34k steps, 50 episodes (docs/results.md, 2026-12-22).
+# earlier 0.995 (200 steps) scored 22.4 ± 4.6 lower at 34k steps, and 15.4 ± 5.5 higher at 11k, 50 episodes each
+# (docs/results.md, 2026-12-22): the long average pays off once the fit has stopped improving.
 #   python examples/train_teacher.py --config-name train_teacher_long env=hopper-medium-expert
 #   python examples/train_teacher.py --config-name train_teacher_long run_dir=runs/teacher/X checkpoint.resume=true
 defaults:
