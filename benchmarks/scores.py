@@ -301,9 +301,9 @@ def train_in_chunks(
             point.update(fit(target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
-        if on_point is not None:
-            on_point([c for c in curve if c["step"] <= target and on_grid(c)])
         done_curve = [c for c in curve if c["step"] <= target and on_grid(c)]
+        if on_point is not None:
+            on_point(done_curve)
         if until_plateau and plateaued(done_curve):
             return done_curve
     return [c for c in curve if c["step"] <= total and on_grid(c)]
