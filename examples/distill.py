@@ -28,7 +28,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_cplan.checkpoint import build_teacher, load_checkpoint, load_state
 from torchrl_cplan.modules import ConsistencyPrecond
 from torchrl_cplan.objectives import GuidedConsistencyDistillationLoss
-from torchrl_cplan.training import ExponentialMovingAverage, autocast, optimizer_step, restore_rng_state
+from torchrl_cplan.training import autocast, optimizer_step, restore_rng_state
 
 import utils
 
@@ -81,15 +81,14 @@ def train(cfg: DictConfig) -> str:
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
     optimizer, scheduler = utils.make_optimizer(cfg.optim, loss_module.parameters())
-    ema = ExponentialMovingAverage(student, cfg.optim.ema_decay)
+    ema = utils.make_ema(student, cfg.optim)
     step, logger_state = 0, None
     if resume is not None:
         if resume["model"] != model:
             raise ValueError(f"checkpoint.resume: {cfg.checkpoint.path!r} was distilled from another network.")
         tr = resume["training"]
         loss_module.load_state_dict(tr["loss"])
-        ema.load_state_dict(tr["ema"])
-        ema.decay = float(cfg.optim.ema_decay)  # the config's decay from here on (its default: the same)
+        utils.resume_ema(ema, tr["ema"], cfg.optim)
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

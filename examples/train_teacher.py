@@ -33,7 +33,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl_cplan.checkpoint import build_inverse_dynamics, build_teacher, load_state
 from torchrl_cplan.data import Normalizer
 from torchrl_cplan.objectives import EDMLoss, InverseDynamicsLoss, TeacherObjective
-from torchrl_cplan.training import ExponentialMovingAverage, autocast, optimizer_step, restore_rng_state
+from torchrl_cplan.training import autocast, optimizer_step, restore_rng_state
 
 import utils
 
@@ -99,8 +99,8 @@ def train(cfg: DictConfig) -> str:
     )
     optimizer, scheduler = utils.make_optimizer(cfg.optim, objective.parameters())
     emas = {
-        "teacher": ExponentialMovingAverage(teacher, cfg.optim.ema_decay),
-        "inverse_dynamics": ExponentialMovingAverage(inverse_dynamics, cfg.optim.ema_decay),
+        "teacher": utils.make_ema(teacher, cfg.optim),
+        "inverse_dynamics": utils.make_ema(inverse_dynamics, cfg.optim),
     }
     step, logger_state = 0, None
     if resume is not None:
@@ -108,8 +108,7 @@ def train(cfg: DictConfig) -> str:
         load_state(teacher, tr["teacher"], "raw teacher", cfg.checkpoint.path)
         load_state(inverse_dynamics, tr["inverse_dynamics"], "raw inverse dynamics", cfg.checkpoint.path)
         for name, ema in emas.items():
-            ema.load_state_dict(tr["ema"][name])
-            ema.decay = float(cfg.optim.ema_decay)  # the config's decay from here on (its default: the same)
+            utils.resume_ema(ema, tr["ema"][name], cfg.optim)
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

@@ -21,6 +21,7 @@ from torchrl_cplan.checkpoint import load_checkpoint, model_config, save_checkpo
 from torchrl_cplan.data import OfflineDataset, goal_augmented, load_dataset
 from torchrl_cplan.training import (
     DistributedContext,
+    ExponentialMovingAverage,
     capture_rng_state,
     check_replicas,
     gradient_steps,
@@ -176,6 +177,20 @@ def make_optimizer(optim_cfg: DictConfig, params) -> tuple[torch.optim.Optimizer
         decay_steps=optim_cfg.get("decay_steps"),
         min_lr=optim_cfg.get("min_lr", 0.0),
     )
+
+
+def make_ema(module: nn.Module, optim_cfg: DictConfig) -> ExponentialMovingAverage:
+    """The sampling EMA of ``optim``: ``ema_decay`` at most, warmed up by ``ema_rampup_ratio`` (EDM's ramp) when set."""
+    return ExponentialMovingAverage(module, optim_cfg.ema_decay, rampup_ratio=optim_cfg.get("ema_rampup_ratio"))
+
+
+def resume_ema(ema: ExponentialMovingAverage, state: Mapping, optim_cfg: DictConfig) -> None:
+    """Loads a checkpoint's EMA (weights and update count); the config's decay and ramp apply from here on (their
+    defaults: the checkpoint's own), so that a resumed run can try another horizon on the same weights."""
+    ema.load_state_dict(state)
+    ema.decay = float(optim_cfg.ema_decay)
+    ratio = optim_cfg.get("ema_rampup_ratio")
+    ema.rampup_ratio = None if ratio is None else float(ratio)
 
 
 # --------------------------------------------------------------------------------------------------------- logging

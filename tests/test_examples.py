@@ -425,19 +425,22 @@ class TestResume:
         assert seen == [{"start_steps": 5, "start_share": 0.5}, {"start_steps": 5, "start_share": 0.25}]
 
     def test_resume_takes_the_configs_ema_decay(self, datasets, tmp_path):
-        """A resumed run averages with ``optim.ema_decay`` as given now (the checkpoint stores the old one)."""
+        """A resumed run averages with ``optim.ema_decay`` and ``optim.ema_rampup_ratio`` as given now (the
+        checkpoint stores the old ones)."""
         import train_teacher
 
         base = [*data_overrides(datasets), *TINY_NET, *COMMON, "logger=none", f"run_dir={tmp_path}"]
         train_teacher.train(compose("train_teacher", [*base, "train.steps=1", "optim.ema_decay=0.9"]))
-        train_teacher.train(
-            compose("train_teacher", [*base, "train.steps=2", "checkpoint.resume=true", "optim.ema_decay=0.5"])
-        )
+        ema = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["training"]["ema"]
+        assert [state["_extra_state"]["rampup_ratio"] for state in ema.values()] == [None, None]
+        resumed = ["train.steps=2", "checkpoint.resume=true", "optim.ema_decay=0.5", "optim.ema_rampup_ratio=0.05"]
+        train_teacher.train(compose("train_teacher", [*base, *resumed]))
         ema = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["training"]["ema"]
         assert {name: state["_extra_state"]["decay"] for name, state in ema.items()} == {
             "teacher": 0.5,
             "inverse_dynamics": 0.5,
         }
+        assert [state["_extra_state"]["rampup_ratio"] for state in ema.values()] == [0.05, 0.05]
 
     def test_resume_without_checkpoint_fails(self, datasets, tmp_path):
         import train_teacher

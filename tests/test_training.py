@@ -72,6 +72,46 @@ class TestExponentialMovingAverage:
     def test_rejects_bad_decay(self):
         with pytest.raises(ValueError, match="decay"):
             ExponentialMovingAverage(nn.Linear(1, 1), decay=1.0)
+        with pytest.raises(ValueError, match="rampup_ratio"):
+            ExponentialMovingAverage(nn.Linear(1, 1), rampup_ratio=0.0)
+
+    def test_edm_rampup_half_life(self):
+        """EDM's ramp: after n updates the half-life is ``r (n + 1)`` updates, capped by ``decay``."""
+        ema = ExponentialMovingAverage(nn.Linear(1, 1), decay=0.9995, rampup_ratio=0.05)
+        ema.num_updates = 9_999  # the 10,000th update: a half-life of 500 updates
+        assert ema.current_decay() == pytest.approx(0.5 ** (1 / 500))
+        assert ema.current_decay() ** 500 == pytest.approx(0.5)
+        ema.num_updates = 40_000  # 0.05 * 40,001 updates would outgrow the cap's half-life of about 1,386
+        assert ema.current_decay() == 0.9995
+        ema.num_updates = 0  # the first update all but copies the weights
+        assert ema.current_decay() == pytest.approx(0.5**20)
+
+    def test_edm_rampup_average_in_closed_form(self):
+        """Weights ``w_k = k`` averaged under the ramp r = 1 (``d_n = 0.5 ** (1 / (n + 1))``, cap 0.9): the EMA
+        after each update equals the product-of-decays sum computed here in float64."""
+        net = nn.Linear(1, 1, bias=False)
+        with torch.no_grad():
+            net.weight.fill_(0.0)
+        ema = ExponentialMovingAverage(net, decay=0.9, rampup_ratio=1.0)
+        expected = 0.0
+        for k in range(1, 8):
+            with torch.no_grad():
+                net.weight.fill_(float(k))
+            d = min(0.9, 0.5 ** (1.0 / k))
+            expected = d * expected + (1 - d) * k
+            ema.update(net)
+            assert ema.module.weight.item() == pytest.approx(expected, rel=1e-6)
+        assert 0.5 ** (1 / 6) < 0.9 < 0.5 ** (1 / 7)  # the ramp for 6 updates, the cap on the 7th
+
+    def test_rampup_state_round_trip_and_older_states(self):
+        ema = ExponentialMovingAverage(nn.Linear(3, 2), decay=0.99, rampup_ratio=0.05)
+        other = ExponentialMovingAverage(nn.Linear(3, 2), decay=0.99)
+        other.load_state_dict(ema.state_dict())
+        assert other.rampup_ratio == 0.05
+        state = ema.state_dict()
+        del state["_extra_state"]["rampup_ratio"]  # a checkpoint written before the ramp existed
+        other.load_state_dict(state)
+        assert other.rampup_ratio is None and other.current_decay() == pytest.approx(1 / 10)
 
 
 class TestRngState:

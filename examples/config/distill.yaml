@@ -42,6 +42,7 @@ optim:
   min_lr: 0.0
   grad_clip: 1.0
   ema_decay: 0.99
+  ema_rampup_ratio: null # EDM's EMA ramp: a half-life of this share of the steps so far, up to ema_decay (EDM: 0.05)
 
 train:
   steps: 1500

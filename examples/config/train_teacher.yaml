@@ -54,6 +54,7 @@ optim:
   min_lr: 0.0
   grad_clip: 1.0      # max global gradient norm (null: no clipping)
   ema_decay: 0.995  # EMA of the weights used for sampling (0: raw weights; a resume takes this value)
+  ema_rampup_ratio: null # EDM's EMA ramp: a half-life of this share of the steps so far, up to ema_decay (EDM: 0.05)
 
 train:
   steps: 3000

@@ -59,6 +59,7 @@ optim:
   min_lr: 0.0
   grad_clip: 1.0      # max global gradient norm (null: no clipping)
   ema_decay: 0.9995 # EMA of the sampling weights, a 2,000-step average (0: raw weights; a resume takes this value)
+  ema_rampup_ratio: null # EDM's EMA ramp: a half-life of this share of the steps so far, up to ema_decay (EDM: 0.05)
 
 train:
   steps: 40000
