@@ -88,7 +88,7 @@ def train(cfg: DictConfig) -> str:
             raise ValueError(f"checkpoint.resume: {cfg.checkpoint.path!r} was distilled from another network.")
         tr = resume["training"]
         loss_module.load_state_dict(tr["loss"])
-        utils.resume_ema(ema, tr["ema"], cfg.optim)
+        utils.resume_ema(ema, tr["ema"])
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

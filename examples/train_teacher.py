@@ -108,7 +108,7 @@ def train(cfg: DictConfig) -> str:
         load_state(teacher, tr["teacher"], "raw teacher", cfg.checkpoint.path)
         load_state(inverse_dynamics, tr["inverse_dynamics"], "raw inverse dynamics", cfg.checkpoint.path)
         for name, ema in emas.items():
-            utils.resume_ema(ema, tr["ema"][name], cfg.optim)
+            utils.resume_ema(ema, tr["ema"][name])
         optimizer.load_state_dict(tr["optimizer"])
         scheduler.load_state_dict(tr["scheduler"])
         step, logger_state = tr["step"], tr.get("logger")

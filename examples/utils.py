@@ -184,13 +184,12 @@ def make_ema(module: nn.Module, optim_cfg: DictConfig) -> ExponentialMovingAvera
     return ExponentialMovingAverage(module, optim_cfg.ema_decay, rampup_ratio=optim_cfg.get("ema_rampup_ratio"))
 
 
-def resume_ema(ema: ExponentialMovingAverage, state: Mapping, optim_cfg: DictConfig) -> None:
-    """Loads a checkpoint's EMA (weights and update count); the config's decay and ramp apply from here on (their
-    defaults: the checkpoint's own), so that a resumed run can try another horizon on the same weights."""
+def resume_ema(ema: ExponentialMovingAverage, state: Mapping) -> None:
+    """Loads a checkpoint's EMA (weights and update count) into one from :func:`make_ema`, whose decay and ramp (the
+    config's) apply from here on, so that a resumed run can try another horizon on the same weights."""
+    decay, rampup_ratio = ema.decay, ema.rampup_ratio
     ema.load_state_dict(state)
-    ema.decay = float(optim_cfg.ema_decay)
-    ratio = optim_cfg.get("ema_rampup_ratio")
-    ema.rampup_ratio = None if ratio is None else float(ratio)
+    ema.decay, ema.rampup_ratio = decay, rampup_ratio
 
 
 # --------------------------------------------------------------------------------------------------------- logging
