@@ -236,6 +236,30 @@ def training_fit(run_dir: Path, step: int, window: int, stage: str = "teacher") 
     return {"denoising_mse": statistics.fmean(rows), "denoising_mse_se": se, "denoising_mse_rows": len(rows)}
 
 
+def same_fit(point: dict, recorded: dict, rtol: float = 1e-9) -> bool:
+    """Whether a retrained chunk reproduces a recorded one: the same logged training fit (:func:`training_fit`, the
+    mean over 20 batches of the unweighted denoising error) to ``rtol``. A resumed run continues bit for bit on one
+    machine and thread count (``torchrl_cplan.training.state``), so equal fits mean equal weights; a run on other
+    hardware, data or code differs from the first batches on and is scored again."""
+    keys = ("denoising_mse", "denoising_mse_rows")
+    if not all(k in point and k in recorded for k in keys) or point["denoising_mse_rows"] != recorded[keys[1]]:
+        return False
+    return math.isclose(point["denoising_mse"], recorded["denoising_mse"], rel_tol=rtol, abs_tol=0.0)
+
+
+def recorded_curve(path: str | None, task: str, seed: int) -> list[dict]:
+    """The teacher curve (``score_vs_teacher_steps``) that the results file ``path`` holds for ``task`` and ``seed``,
+    finished or in progress; ``[]`` without ``path``."""
+    if path is None:
+        return []
+    payload = load_json(Path(path), None)
+    if payload is None:
+        raise FileNotFoundError(f"--recorded: {path} does not exist")
+    progress = payload.get("in_progress", {}).get(run_name(task, seed), {})
+    finished = [e for e in payload.get("entries", []) if e["task"] == task and e["seeds"] == [seed]]
+    return progress.get("score_vs_teacher_steps") or (finished[0]["score_vs_teacher_steps"] if finished else [])
+
+
 def train_in_chunks(
     name: str,
     cmd: list[str],
@@ -250,6 +274,7 @@ def train_in_chunks(
     fit=None,
     start: int = 0,
     on_point=None,
+    recorded: list[dict] = (),
 ) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
@@ -260,6 +285,8 @@ def train_in_chunks(
     the chunks are ``start, start + every, ...``, the first one its checkpoint at ``start``, scored as the others.
     ``on_point(curve)``, where given, is called with the curve so far after each point is scored (the pipeline puts
     it in the results file at once: a run folder can be lost with its machine before the stage ends).
+    ``recorded``: the curve an earlier run of the same command recorded (its folder lost): a point whose training
+    fit the retrained run reproduces (:func:`same_fit`: the same weights) takes the recorded score unscored.
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
@@ -295,10 +322,14 @@ def train_in_chunks(
         elif point is None:
             point = {"step": target, "train_wall_s": None}
             curve.append(point)
-        if point.get("episodes") != episodes:
-            point.update(score(kept, target))
         if fit is not None and "denoising_mse" not in point:
             point.update(fit(target))
+        if point.get("episodes") != episodes:
+            earlier = next((c for c in recorded if c["step"] == target and c.get("episodes") == episodes), None)
+            if earlier is not None and same_fit(point, earlier):
+                point.update({**earlier, "train_wall_s": point["train_wall_s"], "score_recorded": True})
+            else:
+                point.update(score(kept, target))
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
         done_curve = [c for c in curve if c["step"] <= target and on_grid(c)]
@@ -481,6 +512,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         fit=lambda k: training_fit(teacher.parent, k, min(1000, args.eval_every)),
         start=args.teacher_from,
         on_point=lambda points: record_progress(out, task, seed, score_vs_teacher_steps=points),
+        recorded=recorded_curve(args.recorded, task, seed),
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = work / "teacher" / f"step{best['step']}.pt"
@@ -754,6 +786,14 @@ def main(argv=None):
         "another setting, e.g. optim.ema_decay): its chunks are STEP, STEP + --eval-every, ... up to "
         "--teacher-steps, the first one its checkpoint at STEP (teacher/step<STEP>.pt or checkpoint.pt)",
     )
+    parser.add_argument(
+        "--recorded",
+        default=None,
+        metavar="FILE",
+        help="a results file with this command's teacher curve from a lost run folder: a retrained chunk whose "
+        "training fit matches the recorded one (the same weights) keeps its recorded score instead of another "
+        "evaluation",
+    )
     parser.add_argument("--distill-steps", type=int, default=6000)
     parser.add_argument(
         "--until-plateau",
@@ -917,6 +957,7 @@ def main(argv=None):
                 "teacher_steps",
                 "eval_every",
                 "teacher_from",
+                "recorded",
                 "distill_steps",
                 "until_plateau",
                 "distill_eval_every",

@@ -561,6 +561,60 @@ def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch)
         chunks("d", False, at=4, start=4)
 
 
+def test_train_in_chunks_keeps_a_recorded_score_only_for_the_same_fit(tmp_path, monkeypatch):
+    """A retrained chunk whose training fit equals the recorded one (same weights) takes the recorded score and is
+    not evaluated; one whose fit differs, or that was scored on another episode count, is evaluated again."""
+    scores = _load("scores")
+    monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    cmd = [sys.executable, "-c", f"import sys, pathlib; pathlib.Path({str(ckpt)!r}).write_text(sys.argv[1][12:])"]
+    fits = {1: 0.5, 2: 0.25, 3: 0.125}
+    recorded = [
+        {"step": 1, "normalized_score_mean": 11.0, "normalized_score_std": 2.0, "episodes": 4, "denoising_mse": 0.5},
+        {"step": 2, "normalized_score_mean": 22.0, "normalized_score_std": 2.0, "episodes": 4, "denoising_mse": 0.2},
+        {"step": 3, "normalized_score_mean": 33.0, "normalized_score_std": 2.0, "episodes": 9, "denoising_mse": 0.125},
+    ]
+    for r in recorded:
+        r.update(denoising_mse_se=0.01, denoising_mse_rows=20, train_wall_s=99.0)
+    scored = []
+
+    def score(kept, k):
+        scored.append(k)
+        return {"normalized_score_mean": -1.0, "normalized_score_std": 1.0, "episodes": 4}
+
+    def fit(k):
+        return {"denoising_mse": fits[k], "denoising_mse_se": 0.01, "denoising_mse_rows": 20}
+
+    curve = scores.train_in_chunks(
+        "t", cmd, ckpt, 1, 3, tmp_path / "c.json", score, 4, tmp_path / "log", fit=fit, recorded=recorded
+    )
+    assert scored == [2, 3]  # step 2: another fit; step 3: recorded over 9 episodes
+    assert [c["normalized_score_mean"] for c in curve] == [11.0, -1.0, -1.0]
+    assert curve[0]["score_recorded"] and curve[0]["train_wall_s"] != 99.0
+    assert not any(c.get("score_recorded") for c in curve[1:])
+    assert scores.same_fit(fit(1), recorded[0]) and not scores.same_fit(
+        {**fit(1), "denoising_mse_rows": 19}, recorded[0]
+    )
+    assert not scores.same_fit({"normalized_score_mean": 11.0}, recorded[0])  # no fit logged: never the same
+
+
+def test_recorded_curve_reads_a_results_file(tmp_path):
+    scores = _load("scores")
+    curve = [{"step": 1, "normalized_score_mean": 1.0}]
+    path = tmp_path / "r.json"
+    path.write_text(
+        json.dumps({"entries": [], "in_progress": {"hopper-medium-expert seed 1": {"score_vs_teacher_steps": curve}}})
+    )
+    assert scores.recorded_curve(str(path), "hopper-medium-expert", 1) == curve
+    assert scores.recorded_curve(str(path), "hopper-medium-expert", 2) == []
+    path.write_text(json.dumps({"entries": [{"task": "t", "seeds": [2], "score_vs_teacher_steps": curve}]}))
+    assert scores.recorded_curve(str(path), "t", 2) == curve
+    assert scores.recorded_curve(None, "t", 2) == []
+    with pytest.raises(FileNotFoundError, match="--recorded: .*missing.json"):
+        scores.recorded_curve(str(tmp_path / "missing.json"), "t", 2)
+
+
 def test_variants_table_reads_settings_and_checks_provenance(tmp_path):
     from torchrl_cplan.checkpoint import save_checkpoint
 
