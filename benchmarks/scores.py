@@ -22,6 +22,9 @@ Results are merged into ``benchmarks/results/scores.json`` as each (task, seed) 
 machine, the versions and the seeds; every entry keeps its episodes' scores (``episode_scores``, ``eval_seeds``), so
 that the planners' episodes can still be paired when the run folder is gone. These are D4RL-style datasets
 generated on Gymnasium v5 and PointMaze, NOT the D4RL files: the paper's numbers are for reference only.
+A run folder moves to another machine as one tar (``benchmarks/run_archive.py``: the evaluations, the logs, the
+latest and the best checkpoints), and a lost one can be trained again with ``--recorded`` (its scored chunks kept
+where the retrained fit matches).
 
     nohup python benchmarks/scores.py > runs/scores.log 2>&1 &   # every task, seed 0 of each first; resumes
     python benchmarks/scores.py --tasks hopper-medium-expert --seeds 0
@@ -288,6 +291,10 @@ def train_in_chunks(
     ``recorded``: the curve an earlier run of the same command recorded (its folder lost): a point whose training
     fit the retrained run reproduces (:func:`same_fit`: the same weights) takes the recorded score unscored.
 
+    A chunk scored in ``curve_file`` whose ``step<k>.pt`` is gone while the run stands at or past it (a run folder
+    restored by ``benchmarks/run_archive.py``, which keeps the best chunk only) keeps its point and is not trained
+    again.
+
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
     ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
     """
@@ -301,8 +308,11 @@ def train_in_chunks(
     for target in range(start or every, total + 1, every):
         kept = checkpoint.with_name(f"step{target}.pt")
         point = next((c for c in curve if c["step"] == target), None)
-        if not kept.is_file():
-            done = step_of(checkpoint)
+        done = None if kept.is_file() else step_of(checkpoint)
+        if done is not None and done >= target and point is not None and point.get("episodes") == episodes:
+            if done == target:  # the weights the point was scored on
+                shutil.copyfile(checkpoint, kept)
+        elif done is not None:
             if target == start and done != start:
                 raise FileNotFoundError(
                     f"{name}: the run should stand at step {start} (its start) but {kept} does not exist and "
@@ -338,6 +348,17 @@ def train_in_chunks(
         if until_plateau and plateaued(done_curve):
             return done_curve
     return [c for c in curve if c["step"] <= total and on_grid(c)]
+
+
+def kept_chunk(path: Path) -> Path:
+    """``path``, the kept checkpoint of a curve's best chunk, which the next stage reads: an error naming it where it
+    is gone (a run folder restored from an archive packed before that chunk was the best)."""
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"the best chunk's checkpoint {path} does not exist (its score is in the curve): retrain that stage in a "
+            "new --work-dir, or restore the run folder it was packed from"
+        )
+    return path
 
 
 def student_root(work: Path, teacher_checkpoint: Path, teacher_step: int) -> Path:
@@ -515,7 +536,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         recorded=recorded_curve(args.recorded, task, seed),
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
-    best_ckpt = work / "teacher" / f"step{best['step']}.pt"
+    best_ckpt = kept_chunk(work / "teacher" / f"step{best['step']}.pt")
     teacher_batch = teacher_batch_size(best_ckpt)
     record_progress(
         out, task, seed, score_vs_teacher_steps=curve, teacher_steps=best["step"], teacher_batch_size=teacher_batch
@@ -558,6 +579,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         on_point=lambda points: record_progress(out, task, seed, score_vs_distill_steps=points),
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
+    kept_chunk(root / "distill" / f"step{best_student['step']}.pt")
     record_progress(out, task, seed, score_vs_distill_steps=distill_curve, distill_steps=best_student["step"])
 
     # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N

@@ -599,6 +599,86 @@ def test_train_in_chunks_keeps_a_recorded_score_only_for_the_same_fit(tmp_path, 
     assert not scores.same_fit({"normalized_score_mean": 11.0}, recorded[0])  # no fit logged: never the same
 
 
+def _fake_run(run):
+    """A scores.py run folder in miniature: 200-byte 'checkpoints', small result files."""
+    files = {
+        "curve.json": json.dumps(
+            [{"step": 1, "normalized_score_mean": 5.0}, {"step": 2, "normalized_score_mean": 9.0}]
+        ),
+        "teacher/checkpoint.pt": "b" * 200,
+        "teacher/step1.pt": "a" * 200,
+        "teacher/step2.pt": "b" * 200,  # the best chunk, equal to the latest checkpoint
+        "teacher/logs/teacher/scalars/train/denoising_mse.csv": "50,0.1\n",
+        "curve_step2/results.json": "{}",
+        "from_teacher_step2/distill_curve.json": json.dumps(
+            [{"step": 1, "normalized_score_mean": 7.0}, {"step": 2, "normalized_score_mean": 3.0}]
+        ),
+        "from_teacher_step2/distill/checkpoint.pt": "d" * 200,
+        "from_teacher_step2/distill/step1.pt": "c" * 200,  # the best student chunk
+        "from_teacher_step2/distill/step2.pt": "d" * 200,
+    }
+    for name, text in files.items():
+        (run / name).parent.mkdir(parents=True, exist_ok=True)
+        (run / name).write_text(text)
+    return files
+
+
+def test_run_archive_keeps_what_resuming_reads(tmp_path):
+    """The archive holds the small files, each stage's latest checkpoint and the best chunk of each curve (stored once
+    where equal to the latest: a hard link), not the other chunks; unpacked, every kept file is byte for byte the
+    same; unpacking over a folder with files in it, or packing a folder that is not there, is refused."""
+    import tarfile
+
+    archive = _load("run_archive")
+    files = _fake_run(tmp_path / "run")
+    names = archive.pack(tmp_path / "run", tmp_path / "a.tar", small=100)
+    left_out = {"teacher/step1.pt", "from_teacher_step2/distill/step2.pt"}
+    assert sorted(names) == sorted(set(files) - left_out)
+    with tarfile.open(tmp_path / "a.tar") as tar:
+        assert tar.getmember("teacher/step2.pt").islnk() and tar.getmember("teacher/step2.pt").size == 0
+        assert tar.getmember("from_teacher_step2/distill/step1.pt").isfile()
+    archive.unpack(tmp_path / "a.tar", tmp_path / "restored")
+    for name in names:
+        assert (tmp_path / "restored" / name).read_text() == files[name]
+    assert not any((tmp_path / "restored" / name).exists() for name in left_out)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "keep.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="busy is not empty"):
+        archive.unpack(tmp_path / "a.tar", tmp_path / "busy")
+    assert [p.name for p in (tmp_path / "busy").iterdir()] == ["keep.txt"]
+    with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
+        archive.pack(tmp_path / "nowhere", tmp_path / "b.tar")
+    assert not (tmp_path / "b.tar").exists()
+
+
+def test_train_in_chunks_resumes_a_restored_run_without_its_chunks(tmp_path, monkeypatch):
+    """A run restored from an archive stands at step 2 with its scored points at 1 and 2 and no step<k>.pt of
+    theirs: it trains 2 -> 3 only and scores 3 only (step2.pt kept again from the checkpoint that stands there); a
+    best chunk's checkpoint that is gone is an error naming it."""
+    scores = _load("scores")
+    monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_text("2")
+    curve = [{"step": k, "normalized_score_mean": 10.0 * k, "normalized_score_std": 1.0, "episodes": 4} for k in (1, 2)]
+    (tmp_path / "c.json").write_text(json.dumps(curve))
+    trained, scored = [], []
+    cmd = [sys.executable, "-c", f"import sys, pathlib; pathlib.Path({str(ckpt)!r}).write_text(sys.argv[1][12:])"]
+
+    def score(kept, k):
+        scored.append(k)
+        return {"normalized_score_mean": 5.0, "normalized_score_std": 1.0, "episodes": 4}
+
+    monkeypatch.setattr(scores, "run", lambda c, log: (trained.append(c[-2]), subprocess.run(c, check=True)))
+    out = scores.train_in_chunks("t", cmd, ckpt, 1, 3, tmp_path / "c.json", score, 4, tmp_path / "log")
+    assert [c["normalized_score_mean"] for c in out] == [10.0, 20.0, 5.0]
+    assert trained == ["train.steps=3"] and scored == [3]
+    assert ckpt.with_name("step2.pt").read_text() == "2"  # the run stood at 2: the chunk 2 scored, kept again
+    assert scores.kept_chunk(ckpt.with_name("step3.pt")) == ckpt.with_name("step3.pt")
+    with pytest.raises(FileNotFoundError, match="step1.pt does not exist"):
+        scores.kept_chunk(ckpt.with_name("step1.pt"))
+
+
 def test_recorded_curve_reads_a_results_file(tmp_path):
     scores = _load("scores")
     curve = [{"step": 1, "normalized_score_mean": 1.0}]
