@@ -951,6 +951,11 @@ def main(argv=None):
             args.preset = preset
         setattr(args, name, rest)
     out = Path(args.out)
+    if args.recorded is not None and Path(args.recorded).resolve() == out.resolve():
+        parser.error(
+            f"--recorded {args.recorded} is also --out, which the run rewrites as its chunks finish: record from a "
+            "copy (e.g. git show <commit>:<file> > copy.json)"
+        )
     if args.replot:
         if not out.is_file():
             raise FileNotFoundError(f"--replot: {out} does not exist; run benchmarks/scores.py first")

@@ -971,6 +971,14 @@ def test_scores_without_default_times_needs_a_schedule(capsys):
     assert "--no-cp-default-times needs at least one --cp-times schedule" in capsys.readouterr().err
 
 
+def test_scores_refuses_to_record_from_its_own_output(tmp_path, capsys):
+    scores = _load("scores")
+    out = tmp_path / "scores.json"
+    with pytest.raises(SystemExit):
+        scores.main(["--recorded", str(out), "--out", str(tmp_path / "." / "scores.json"), "--replot"])
+    assert "is also --out, which the run rewrites" in capsys.readouterr().err
+
+
 def test_scores_records_finished_stages_until_the_entries_land(tmp_path, monkeypatch):
     """Each finished stage goes to the results file's in_progress at once (beside other runs' entries, untouched);
     the run's entries replace its record, another run's record stays."""
