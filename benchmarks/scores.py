@@ -244,8 +244,9 @@ def same_fit(point: dict, recorded: dict, rtol: float = 1e-9) -> bool:
     mean over 20 batches of the unweighted denoising error) to ``rtol``. A resumed run continues bit for bit on one
     machine and thread count (``torchrl_cplan.training.state``), so equal fits mean equal weights; a run on other
     hardware, data or code differs from the first batches on and is scored again."""
-    keys = ("denoising_mse", "denoising_mse_rows")
-    if not all(k in point and k in recorded for k in keys) or point["denoising_mse_rows"] != recorded[keys[1]]:
+    if not all(k in point and k in recorded for k in ("denoising_mse", "denoising_mse_rows")):
+        return False
+    if point["denoising_mse_rows"] != recorded["denoising_mse_rows"]:
         return False
     return math.isclose(point["denoising_mse"], recorded["denoising_mse"], rel_tol=rtol, abs_tol=0.0)
 
@@ -579,12 +580,11 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         on_point=lambda points: record_progress(out, task, seed, score_vs_distill_steps=points),
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
-    kept_chunk(root / "distill" / f"step{best_student['step']}.pt")
+    student_ckpt = kept_chunk(root / "distill" / f"step{best_student['step']}.pt")
     record_progress(out, task, seed, score_vs_distill_steps=distill_curve, distill_steps=best_student["step"])
 
     # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N
     # of Figure 2 on --figure-task), 5. behaviour cloning
-    student_ckpt = root / "distill" / f"step{best_student['step']}.pt"
     w_dd, _, dd_selection = select_guidance(
         best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log
     )
