@@ -239,6 +239,23 @@ def training_fit(run_dir: Path, step: int, window: int, stage: str = "teacher") 
     return {"denoising_mse": statistics.fmean(rows), "denoising_mse_se": se, "denoising_mse_rows": len(rows)}
 
 
+def training_time(run_dir: Path, start: int, end: int, stage: str = "teacher") -> dict:
+    """The training time a run's csv log records over the steps ``(start, end]``: ``{"train_s"}``, the sum over the
+    logged rows of ``time/steps_per_second`` of the steps since the row before over that row's rate (each rate is
+    measured over its own logging interval), so a chunk trained across resumes counts every part, without start-up
+    and evaluation (a resume from a checkpoint between two rows counts at most one interval twice); ``{}`` where the
+    rows do not reach ``end`` (another logger)."""
+    from torchrl_cplan.training import read_csv_scalar
+
+    logged = read_csv_scalar(str(run_dir / "logs" / stage), "time/steps_per_second")
+    previous, seconds = start, 0.0
+    for step, rate in logged:
+        if start < step <= end and rate > 0:
+            seconds += (step - previous) / rate
+            previous = step
+    return {"train_s": seconds} if previous == end > start else {}
+
+
 def same_fit(point: dict, recorded: dict, rtol: float = 1e-9) -> bool:
     """Whether a retrained chunk reproduces a recorded one: the same logged training fit (:func:`training_fit`, the
     mean over 20 batches of the unweighted denoising error) to ``rtol``. A resumed run continues bit for bit on one
@@ -284,7 +301,8 @@ def train_in_chunks(
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
     ``episodes`` episodes (a point scored on another count is scored again). With ``until_plateau``, stop after
     the first chunk that :func:`plateaued` (``total`` is then the cap). ``fit(k) -> dict``, where given, adds the
-    run's training fit at step ``k`` to its point (:func:`training_fit`), which the rule then reads too.
+    run's training fit at step ``k`` to its point (:func:`training_fit`), which the rule then reads too, and the
+    chunk's training time (:func:`training_time`).
     ``start``: a run that already stands at that step (copied from elsewhere, or resumed under another setting):
     the chunks are ``start, start + every, ...``, the first one its checkpoint at ``start``, scored as the others.
     ``on_point(curve)``, where given, is called with the curve so far after each point is scored (the pipeline puts
@@ -297,7 +315,8 @@ def train_in_chunks(
     again.
 
     Returns the curve ``[{"step", "train_wall_s", "normalized_score_mean", ...}]`` (also written to ``curve_file``);
-    ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part).
+    ``train_wall_s`` is the wall time of the run that finished the chunk (a resumed chunk counts its last part; the
+    whole chunk's training time is ``fit``'s to give, :func:`training_time`).
     """
     if not 0 <= start < total:
         raise ValueError(f"{name}: the run's start step {start} must be in [0, {total}) (the step cap)")
@@ -333,12 +352,13 @@ def train_in_chunks(
         elif point is None:
             point = {"step": target, "train_wall_s": None}
             curve.append(point)
-        if fit is not None and "denoising_mse" not in point:
+        if fit is not None and not {"denoising_mse", "train_s"} & point.keys():
             point.update(fit(target))
         if point.get("episodes") != episodes:
             earlier = next((c for c in recorded if c["step"] == target and c.get("episodes") == episodes), None)
             if earlier is not None and same_fit(point, earlier):
-                point.update({**earlier, "train_wall_s": point["train_wall_s"], "score_recorded": True})
+                timing = {k: point.get(k) for k in ("train_wall_s", "train_s")}  # this run's, not the lost one's
+                point.update({**earlier, **timing, "score_recorded": True})
             else:
                 point.update(score(kept, target))
         curve.sort(key=lambda c: c["step"])
@@ -531,7 +551,10 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.curve_episodes,
         log,
         args.until_plateau,
-        fit=lambda k: training_fit(teacher.parent, k, min(1000, args.eval_every)),
+        fit=lambda k: {
+            **training_fit(teacher.parent, k, min(1000, args.eval_every)),
+            **training_time(teacher.parent, k - args.eval_every, k),
+        },
         start=args.teacher_from,
         on_point=lambda points: record_progress(out, task, seed, score_vs_teacher_steps=points),
         recorded=recorded_curve(args.recorded, task, seed),
@@ -546,6 +569,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     # 3. the student from the best teacher checkpoint, chunk by chunk, each chunk scored with CP N = 2
     root = student_root(work, best_ckpt, best["step"])
     student = root / "distill" / "checkpoint.pt"
+    distill_every = args.distill_eval_every or args.distill_steps
     distill_curve = train_in_chunks(
         "student",
         [
@@ -557,7 +581,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             *args.distill_args,
         ],
         student,
-        args.distill_eval_every or args.distill_steps,
+        distill_every,
         args.distill_steps,
         root / "distill_curve.json",
         lambda kept, k: _score(
@@ -577,6 +601,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.student_curve_episodes,
         log,
         args.until_plateau,
+        fit=lambda k: training_time(student.parent, k - distill_every, k, "distill"),
         on_point=lambda points: record_progress(out, task, seed, score_vs_distill_steps=points),
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])

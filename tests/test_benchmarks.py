@@ -493,6 +493,26 @@ def test_training_fit_reads_the_chunks_last_rows(tmp_path):
     assert scores.training_fit(tmp_path / "elsewhere", 2000, 1000) == {}  # no csv log: no fit, the score decides
 
 
+def test_training_time_sums_the_logged_intervals_across_a_resume(tmp_path):
+    """A chunk's training time from the csv log: each row's steps since the row before over its rate, the rows of
+    a resumed run (the log truncated at its checkpoint) counted as the first run's; {} where the rows stop short."""
+    from torchrl_cplan.training import make_logger
+
+    scores = _load("scores")
+    first = make_logger("csv", str(tmp_path / "run" / "logs"), "teacher")
+    for step in range(50, 501, 50):  # 2 steps/s to 500: 25 s per row
+        first.log_scalar("time/steps_per_second", 2.0, step=step)
+    resumed = make_logger("csv", str(tmp_path / "run" / "logs"), "teacher")  # same folder: appends
+    for step in range(550, 1001, 50):  # 5 steps/s after the resume: 10 s per row
+        resumed.log_scalar("time/steps_per_second", 5.0, step=step)
+    assert scores.training_time(tmp_path / "run", 0, 1000) == {"train_s": pytest.approx(10 * 25 + 10 * 10)}
+    assert scores.training_time(tmp_path / "run", 400, 600)["train_s"] == pytest.approx(25 + 25 + 10 + 10)
+    assert scores.training_time(tmp_path / "run", 1000, 2000) == {}  # the log ends at 1,000
+    assert scores.training_time(tmp_path / "run", 0, 1020) == {}  # no row at the chunk's end
+    assert scores.training_time(tmp_path / "elsewhere", 0, 1000) == {}
+    assert scores.training_time(tmp_path / "run", 0, 1000, "distill") == {}
+
+
 def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
     """With until_plateau the chunks stop at the first one that did not rise; without, they run to the cap. The
     trainer is a stand-in that writes its step as text (no torch import per chunk), read back by step_of."""
@@ -576,7 +596,7 @@ def test_train_in_chunks_keeps_a_recorded_score_only_for_the_same_fit(tmp_path, 
         {"step": 3, "normalized_score_mean": 33.0, "normalized_score_std": 2.0, "episodes": 9, "denoising_mse": 0.125},
     ]
     for r in recorded:
-        r.update(denoising_mse_se=0.01, denoising_mse_rows=20, train_wall_s=99.0)
+        r.update(denoising_mse_se=0.01, denoising_mse_rows=20, train_wall_s=99.0, train_s=99.0)
     scored = []
 
     def score(kept, k):
@@ -584,7 +604,7 @@ def test_train_in_chunks_keeps_a_recorded_score_only_for_the_same_fit(tmp_path, 
         return {"normalized_score_mean": -1.0, "normalized_score_std": 1.0, "episodes": 4}
 
     def fit(k):
-        return {"denoising_mse": fits[k], "denoising_mse_se": 0.01, "denoising_mse_rows": 20}
+        return {"denoising_mse": fits[k], "denoising_mse_se": 0.01, "denoising_mse_rows": 20, "train_s": 7.0}
 
     curve = scores.train_in_chunks(
         "t", cmd, ckpt, 1, 3, tmp_path / "c.json", score, 4, tmp_path / "log", fit=fit, recorded=recorded
@@ -592,6 +612,7 @@ def test_train_in_chunks_keeps_a_recorded_score_only_for_the_same_fit(tmp_path, 
     assert scored == [2, 3]  # step 2: another fit; step 3: recorded over 9 episodes
     assert [c["normalized_score_mean"] for c in curve] == [11.0, -1.0, -1.0]
     assert curve[0]["score_recorded"] and curve[0]["train_wall_s"] != 99.0
+    assert curve[0]["train_s"] == 7.0  # this run's training time, not the recorded run's
     assert not any(c.get("score_recorded") for c in curve[1:])
     assert scores.same_fit(fit(1), recorded[0]) and not scores.same_fit(
         {**fit(1), "denoising_mse_rows": 19}, recorded[0]
