@@ -625,16 +625,23 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     record_progress(out, task, seed, guidance_selection={"dd": dd_selection, "cp": cp_selection})
     cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
     cp_eval = root / f"eval_cp_step{best_student['step']}"
-    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None)]
+    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
     if times is None:
-        finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None))
-    else:  # N = 2 at the picked times, N = 1 from their first time, any other N of the figure at the default times
-        finals += [(student_ckpt, cp_eval, [2], [], w_cp, times), (student_ckpt, cp_eval, [1], [], w_cp, times[:1])]
+        finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None, ()))
+    else:  # N = 2 at the picked times, N = 1 from their first time, any other N of the figure on the Karras grid
+        # from that first time (evaluate.py's planner.sigma_max)
+        finals += [
+            (student_ckpt, cp_eval, [2], [], w_cp, times, ()),
+            (student_ckpt, cp_eval, [1], [], w_cp, times[:1], ()),
+        ]
         others = [n for n in cp_steps if n not in (1, 2)]
-        finals += [(student_ckpt, cp_eval, others, [], w_cp, None)] if others else []
+        from_first = (student_ckpt, cp_eval.with_name(f"{cp_eval.name}_from{times[0]:g}"), others, [], w_cp, None)
+        finals += [(*from_first, (f"planner.sigma_max={times[0]}",))] if others else []
     results = []
-    for checkpoint, out_dir, cps, dds, w, t in finals:
-        results += evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t)
+    for checkpoint, out_dir, cps, dds, w, t, extra in finals:
+        results += evaluate(
+            checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t, overrides=extra
+        )
         record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
         results += evaluate(
@@ -674,6 +681,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "return_mean": r["return_mean"],
             "guidance_scale": r["guidance_scale"],
             **({"times": r["times"]} if r.get("times") is not None else {}),
+            **({"sigma_max": r["sigma_max"]} if r.get("sigma_max") is not None else {}),
+            **({"consistency_times": r["consistency_times"]} if r.get("consistency_times") else {}),
             "teacher_steps": best["step"],
             "distill_steps": best_student["step"] if planner_of(r) == "consistency" else None,
             "teacher_batch_size": teacher_batch,

@@ -153,6 +153,8 @@ def evaluate_planner(cfg: DictConfig, checkpoint: dict, method: str, num_steps: 
         "return_condition": return_condition,
         "network_calls_per_action": planner.network_calls,
         **sampler_options,
+        # the times the consistency planner ran at, explicit or taken from the grid (from sigma_max or T)
+        **({"consistency_times": [float(t) for t in planner.sampler.times]} if method == "cp" else {}),
         "episode_latent": episode_latent,
         "episodes": int(len(returns)),
         "seeds": [int(s) for s in ev.seeds],

@@ -298,6 +298,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "--figure-cp-steps",
         "1",
         "2",
+        "3",
         "--figure-dd-steps",
         "2",
         "--datasets-root",
@@ -335,6 +336,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         ("decision_diffuser", 2),
         ("consistency", 1),
         ("consistency", 2),
+        ("consistency", 3),
         ("teacher_denoiser", 2),
         ("behaviour_cloning", None),
     }
@@ -367,7 +369,11 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert all(p["eval_seed"] == 1000 and p["episodes"] == 2 for p in e["guidance_selection"])
         best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
         assert e["guidance_scale"] == best["guidance_scale"]
-        assert e["times"] == best["times"][: e["steps"]]  # N = 2 at the picked times, N = 1 from the first of them
+        if e["steps"] < 3:  # N = 2 at the picked times, N = 1 from the first of them
+            assert e["times"] == best["times"][: e["steps"]]
+        else:  # any other N on the Karras grid from the first of them
+            assert "times" not in e and e["sigma_max"] == best["times"][0]
+        assert len(e["consistency_times"]) == e["steps"] and e["consistency_times"][0] == best["times"][0]
     assert result["settings"]["cp_times"] == [[5.0, 0.63]] and result["settings"]["teacher_denoiser"]
     (denoiser,) = [e for e in result["entries"] if e["planner"] == "teacher_denoiser"]  # at the student's pick
     cp2 = next(e for e in cp if e["steps"] == 2)
@@ -1213,3 +1219,43 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
     with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "--out", str(out)])
+
+
+def test_over_n_puts_the_figure_together_from_several_runs(tmp_path):
+    """Rows keyed by (planner, N), a later file's replacing an earlier one's; each gap to the reference row paired
+    over the same resets (closed form); behaviour cloning as a row; mismatched resets refused, naming both."""
+    over_n = _load("over_n")
+    reference = [0.0, 1000.0]  # normalised score = returns / 10
+
+    def results(path, rows, seeds=(0,)):
+        rows = [
+            {"method": m, "num_steps": n, "guidance_scale": w, "returns": r, "reference_scores": reference,
+             "seeds": list(seeds), "ms_per_action_median": 10.0 * n, "num_envs": 3}
+            for m, n, w, r in rows
+        ]  # fmt: skip
+        path.write_text(json.dumps({"results": rows, "task": "t", "checkpoint": "c.pt"}))
+        return path
+
+    grid = results(tmp_path / "grid.json", [("cp", 1, 5.0, [100, 200, 300]), ("cp", 2, 5.0, [0, 0, 0])])
+    picked = results(tmp_path / "picked.json", [("cp", 2, 5.0, [500, 700, 600])])
+    dd = results(tmp_path / "dd.json", [("dd", 20, 3.0, [600, 900, 600])])
+    bc = tmp_path / "bc.json"
+    bc.write_text(json.dumps({"returns": [800, 800, 800], "eval_seeds": [0], "steps_trained": 7}))
+    out = tmp_path / "over_n.json"
+    payload = over_n.main(["--results", str(grid), str(picked), str(dd), "--bc", str(bc), "--out", str(out)])
+    rows = {(r["planner"], r["steps"]): r for r in payload["rows"]}
+    assert sorted(rows) == [("cp", 1), ("cp", 2), ("dd", 20)]
+    assert rows[("cp", 2)]["file"] == str(picked) and rows[("cp", 2)]["normalized_score_mean"] == pytest.approx(60)
+    # dd - cp2 per episode: 10, 20, 0 -> mean 10, pstdev sqrt(200/3), s.e. that / sqrt(3)
+    gap = rows[("dd", 20)]["gap_to_reference"]
+    assert gap["mean"] == pytest.approx(10) and gap["paired_stderr"] == pytest.approx(math.sqrt(200 / 3) / math.sqrt(3))
+    assert payload["behaviour_cloning"]["gap_to_reference"]["mean"] == pytest.approx(20)
+    # bc - cp2: 30, 10, 20 -> the same spread
+    assert payload["behaviour_cloning"]["gap_to_reference"]["paired_stderr"] == pytest.approx(gap["paired_stderr"])
+    assert json.loads(out.read_text())["rows"] == payload["rows"] and out.with_suffix(".png").exists()
+
+    other = results(tmp_path / "other.json", [("dd", 10, 3.0, [1, 2, 3])], seeds=(1,))
+    with pytest.raises(ValueError, match="different evaluation seeds"):
+        over_n.main(["--results", str(grid), str(other), "--out", str(tmp_path / "x.json")])
+    with pytest.raises(ValueError, match="--reference dd:5"):
+        over_n.main(["--results", str(dd), "--reference", "dd:5", "--out", str(tmp_path / "x.json")])
