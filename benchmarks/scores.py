@@ -941,8 +941,8 @@ def main(argv=None):
         default=[],
         metavar="T1,T2",
         help="candidate consistency times for CP N = 2 (e.g. 5,0.63), picked with its guidance scale on --curve-seed "
-        "against the default times (80, 2.24); the table's N = 1 then starts from the picked T1 "
-        "(docs/results.md: where the planners start)",
+        "against the default times (80, 2.24); the table's N = 1 then starts from the picked T1, and the "
+        "--figure-task's other N run on the Karras grid from it (docs/results.md: where the planners start)",
     )
     parser.add_argument(
         "--cp-default-times",
