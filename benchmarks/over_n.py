@@ -29,10 +29,21 @@ from _common import header, paired_stderr, write_json  # noqa: E402
 NAMES = {"cp": "consistency planner (N forwards)", "dd": "Decision Diffuser (Heun + CFG: 2N - 1 guided forwards)"}
 
 
-def normalised(returns: list[float], reference: list[float]) -> list[float]:
-    """``100 (R - R_random) / (R_expert - R_random)`` per episode."""
-    low, high = reference
-    return [100.0 * (r - low) / (high - low) for r in returns]
+def summary(task: str | None, returns: list[float], reference: list[float]) -> dict:
+    """Every episode's normalised score (:func:`torchrl_cplan.data.normalized_score` against ``reference``) and their
+    mean, std and standard error."""
+    import numpy as np
+
+    from torchrl_cplan.data import normalized_score
+
+    scores = [float(x) for x in np.atleast_1d(normalized_score(task, returns, reference))]
+    return {
+        "normalized_score_mean": statistics.fmean(scores),
+        "normalized_score_std": statistics.pstdev(scores),
+        "standard_error": statistics.pstdev(scores) / math.sqrt(len(scores)),
+        "episodes": len(scores),
+        "episode_scores": scores,
+    }
 
 
 def load_rows(paths: list[Path]) -> list[dict]:
@@ -46,7 +57,6 @@ def load_rows(paths: list[Path]) -> list[dict]:
             missing = [k for k in ("method", "num_steps", "returns", "reference_scores", "seeds") if k not in r]
             if missing:
                 raise ValueError(f"{path}: a result without {missing} (rerun examples/evaluate.py to record them)")
-            scores = normalised(r["returns"], r["reference_scores"])
             key = (r["method"], r["num_steps"])
             if key in rows:
                 print(f"{path}: {key[0]} N = {key[1]} replaces the row of {rows[key]['file']}")
@@ -59,14 +69,11 @@ def load_rows(paths: list[Path]) -> list[dict]:
                 "sigma_max": r.get("sigma_max"),
                 "consistency_times": r.get("consistency_times"),  # as run (recorded by evaluate.py since 2026-12-23)
                 "temperature": r.get("temperature"),
-                "normalized_score_mean": statistics.fmean(scores),
-                "normalized_score_std": statistics.pstdev(scores),
-                "standard_error": statistics.pstdev(scores) / math.sqrt(len(scores)),
-                "episodes": len(scores),
+                **summary(payload.get("task"), r["returns"], r["reference_scores"]),
+                "reference_scores": r["reference_scores"],
                 "eval_seeds": r["seeds"],
                 "ms_per_action": r["ms_per_action_median"],
                 "num_envs": r.get("num_envs"),
-                "episode_scores": scores,
                 "checkpoint": payload.get("checkpoint"),
                 "checkpoint_training": payload.get("checkpoint_training"),
                 "task": payload.get("task"),
@@ -81,20 +88,17 @@ def load_rows(paths: list[Path]) -> list[dict]:
     return sorted(rows.values(), key=lambda r: (r["planner"], r["steps"]))
 
 
-def behaviour_cloning(path: Path, reference: list[float], seeds: list[int], episodes: int) -> dict:
-    """Behaviour cloning's row from its results file, checked against the planners' resets."""
+def behaviour_cloning(path: Path, planners: dict) -> dict:
+    """Behaviour cloning's row from its results file, checked against the resets of the planners' row ``planners``
+    and scored against its references."""
     bc = json.loads(path.read_text())
+    seeds, episodes = planners["eval_seeds"], planners["episodes"]
     if bc.get("eval_seeds", seeds) != seeds or len(bc["returns"]) != episodes:
         raise ValueError(f"{path}: behaviour cloning ran on seeds {bc.get('eval_seeds')} x {len(bc['returns'])}")
-    scores = normalised(bc["returns"], reference)
     return {
         "planner": "behaviour_cloning",
-        "normalized_score_mean": statistics.fmean(scores),
-        "normalized_score_std": statistics.pstdev(scores),
-        "standard_error": statistics.pstdev(scores) / math.sqrt(len(scores)),
-        "episodes": len(scores),
+        **summary(planners["task"], bc["returns"], planners["reference_scores"]),
         "steps_trained": bc.get("steps_trained"),
-        "episode_scores": scores,
         "file": str(path),
     }
 
@@ -163,15 +167,13 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     rows = load_rows(args.results)
-    first = json.loads(args.results[0].read_text())["results"][0]
-    bc = None
-    if args.bc is not None:
-        bc = behaviour_cloning(args.bc, first["reference_scores"], rows[0]["eval_seeds"], rows[0]["episodes"])
-    add_paired_gaps(rows + ([bc] if bc else []), args.reference)
+    bc = behaviour_cloning(args.bc, rows[0]) if args.bc is not None else None
+    every = rows + ([bc] if bc else [])
+    add_paired_gaps(every, args.reference)
     payload = header(rows=rows, behaviour_cloning=bc)
     write_json(args.out, payload)
     plot(payload, args.out.with_suffix(".png"))
-    for r in rows + ([bc] if bc else []):
+    for r in every:
         gap = r["gap_to_reference"]
         print(
             f"{r['planner']:17s} N = {str(r.get('steps', '-')):>3s} {r['normalized_score_mean']:6.1f} ± "

@@ -635,8 +635,11 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             (student_ckpt, cp_eval, [1], [], w_cp, times[:1], ()),
         ]
         others = [n for n in cp_steps if n not in (1, 2)]
-        from_first = (student_ckpt, cp_eval.with_name(f"{cp_eval.name}_from{times[0]:g}"), others, [], w_cp, None)
-        finals += [(*from_first, (f"planner.sigma_max={times[0]}",))] if others else []
+        if others:
+            grid = (f"planner.sigma_max={times[0]}",)
+            finals.append(
+                (student_ckpt, cp_eval.with_name(f"{cp_eval.name}_from{times[0]:g}"), others, [], w_cp, None, grid)
+            )
     results = []
     for checkpoint, out_dir, cps, dds, w, t, extra in finals:
         results += evaluate(
