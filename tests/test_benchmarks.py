@@ -422,6 +422,7 @@ def test_schedules_eval_args_reach_every_point_and_its_cache(tmp_path, monkeypat
     calls = []
     row = {"guidance_scale": 1.0, "episodes": 2, "seeds": [1000], "normalized_score_mean": 5.0}
     row.update(normalized_score_std=2.0, network_calls_per_action=1, ms_per_action_median=3.0, num_envs=2)
+    row.update(returns=[10.0, 30.0], reference_scores=[-10.0, 90.0])
 
     def fake_run(cmd, log):
         calls.append(cmd)
@@ -440,6 +441,7 @@ def test_schedules_eval_args_reach_every_point_and_its_cache(tmp_path, monkeypat
     assert len(calls) == 1 and calls[0][-1] == "planner.temperature=0.0"
     assert payload["settings"]["eval_args"] == ["planner.temperature=0.0"]
     assert payload["points"][0]["normalized_score_stderr"] == pytest.approx(2.0 / 2**0.5)
+    assert payload["points"][0]["episode_scores"] == pytest.approx([20.0, 40.0])  # 100 (R + 10) / 100
     schedules.main(argv)
     assert len(calls) == 1  # the same override: the cache holds
 
