@@ -29,12 +29,10 @@ import re
 import sys
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
-from scores import evaluated_with, run  # noqa: E402  (run: the command, appended to its log, then run from the root)
+from scores import episodes_of, evaluated_with, run  # noqa: E402  (run: the command, appended to its log, then run from the root)
 
 
 def parse_point(spec: str) -> dict:
@@ -106,13 +104,6 @@ def evaluate(spec: str, args) -> dict:
         run(cmd, run_dir.parent / f"{run_dir.name}.log")
     summary = json.loads(out.read_text())
     (r,) = summary["results"]
-    from torchrl_cplan.data import normalized_score
-
-    # every episode's score, so that two points on the same resets can be paired later (the same seed, in order)
-    scores = [
-        round(float(x), 3)
-        for x in np.atleast_1d(normalized_score(summary.get("task"), r["returns"], r["reference_scores"]))
-    ]
     return {
         "point": spec,
         **point,
@@ -121,7 +112,8 @@ def evaluate(spec: str, args) -> dict:
         "seeds": r["seeds"],
         "normalized_score_mean": r["normalized_score_mean"],
         "normalized_score_stderr": r["normalized_score_std"] / r["episodes"] ** 0.5,
-        "episode_scores": scores,
+        # every episode's score, so that two points on the same resets can be paired later (the same seed, in order)
+        "episode_scores": episodes_of(summary.get("task"), r)["episode_scores"],
         "network_calls_per_action": r["network_calls_per_action"],
         "ms_per_action_median": r["ms_per_action_median"],
         "num_envs": r["num_envs"],
