@@ -1,7 +1,9 @@
 """torchrl_cplan.provenance: what results files record, written atomically."""
 
 import json
+import os
 import shlex
+import stat
 import sys
 
 import pytest
@@ -31,3 +33,17 @@ def test_write_json_is_atomic(tmp_path, monkeypatch):
         write_json(path, {"a": 2})
     assert json.loads(path.read_text()) == {"a": 1}  # the saved file is untouched
     assert [p.name for p in path.parent.iterdir()] == ["results.json"]  # no temporary file left behind
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
+def test_write_json_keeps_the_permissions_open_would_give(tmp_path):
+    """Not the temporary file's private 0o600: a new file gets 0o666 less the umask, a replaced one keeps its mode."""
+    umask = os.umask(0o022)
+    try:
+        path = write_json(tmp_path / "results.json", {"a": 1})
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644
+        path.chmod(0o640)
+        write_json(path, {"a": 2})
+        assert stat.S_IMODE(path.stat().st_mode) == 0o640 and json.loads(path.read_text()) == {"a": 2}
+    finally:
+        os.umask(umask)
