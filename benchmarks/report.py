@@ -55,6 +55,9 @@ COLUMNS = (
 # shown where a results file has it (benchmarks/scores.py --teacher-denoiser): the teacher's guided denoiser called at
 # the student's w and times, the no-distillation baseline of two calls
 TEACHER_DENOISER = ("teacher_denoiser", 2, "teacher's denoiser N=2")
+# shown where a results file has it (benchmarks/scores.py's calls_pick): per training seed, whichever of CP N=1 and
+# N=2 scored higher on the selection seed, the consistency planner at two network calls or fewer
+CALLS_PICK = ("consistency", "≤2", "CP ≤2 calls")
 
 
 def pooled(entries: list[dict]) -> tuple[float, float, int]:
@@ -69,6 +72,10 @@ def pooled(entries: list[dict]) -> tuple[float, float, int]:
 
 
 def cell(entries: list[dict], planner: str, steps) -> list[dict]:
+    """The entries of one column: ``planner`` at ``steps`` (``None``: any; ``"≤2"``: the entries marked
+    ``calls_pick``)."""
+    if steps == CALLS_PICK[1]:
+        return [e for e in entries if e["planner"] == planner and e.get("calls_pick")]
     return [e for e in entries if e["planner"] == planner and (steps is None or e["steps"] == steps)]
 
 
@@ -92,28 +99,26 @@ def seed_gap(cp: list[dict], dd: list[dict]) -> tuple[float, float]:
     return m_cp - m_dd, math.sqrt(s_cp**2 / n_cp + s_dd**2 / n_dd)
 
 
-def per_seed_gaps(rows: list[dict]) -> dict[int, tuple[float, float]]:
-    """CP N=2 minus DD N=20 and its standard error (:func:`seed_gap`) for every training seed that has both cells."""
+def per_seed_gaps(rows: list[dict], cp_key=("consistency", 2)) -> dict[int, tuple[float, float]]:
+    """CP N=2 (or the column ``cp_key``) minus DD N=20 and its standard error (:func:`seed_gap`) for every training
+    seed that has both cells."""
     gaps = {}
     for seed in sorted({s for e in rows for s in e["seeds"]}):
-        cp, dd = (
-            cell([e for e in rows if e["seeds"] == [seed]], *key)
-            for key in (("consistency", 2), ("decision_diffuser", 20))
-        )
+        cp, dd = (cell([e for e in rows if e["seeds"] == [seed]], *key) for key in (cp_key, ("decision_diffuser", 20)))
         if cp and dd:
             gaps[seed] = seed_gap(cp, dd)
     return gaps
 
 
-def gap_standard_error(rows: list[dict]) -> float:
-    """The standard error of CP N=2 minus DD N=20: over the training seeds' gaps where there are several (sample
-    std / sqrt(seeds)), else the one seed's from its episodes (:func:`seed_gap`)."""
-    gaps = per_seed_gaps(rows)
+def gap_standard_error(rows: list[dict], cp_key=("consistency", 2)) -> float:
+    """The standard error of CP N=2 (or the column ``cp_key``) minus DD N=20: over the training seeds' gaps where
+    there are several (sample std / sqrt(seeds)), else the one seed's from its episodes (:func:`seed_gap`)."""
+    gaps = per_seed_gaps(rows, cp_key)
     if len(gaps) >= 2:
         return statistics.stdev(g for g, _ in gaps.values()) / math.sqrt(len(gaps))
     if gaps:
         return next(iter(gaps.values()))[1]
-    return seed_gap(*(cell(rows, *key) for key in (("consistency", 2), ("decision_diffuser", 20))))[1]
+    return seed_gap(*(cell(rows, *key) for key in (cp_key, ("decision_diffuser", 20))))[1]
 
 
 def samples_share(rows: list[dict]) -> str:
@@ -130,19 +135,21 @@ def samples_share(rows: list[dict]) -> str:
 
 
 def seed_gaps(entries: list[dict], tasks: list[str]) -> list[str]:
-    """One line per task trained on several seeds: CP N=2 minus DD N=20 seed by seed, then over the seeds."""
+    """One line per task trained on several seeds and CP column (N=2, and the pick at two calls or fewer where
+    marked): CP minus DD N=20 seed by seed, then over the seeds."""
     lines = []
     for task in tasks:
-        gaps = per_seed_gaps([e for e in entries if e["task"] == task])
-        if len(gaps) < 2:
-            continue
-        values = [g for g, _ in gaps.values()]
-        per_seed = ", ".join(f"seed {s} {g:+.1f} ± {se:.1f}" for s, (g, se) in gaps.items())
-        lines.append(
-            f"\n{task}, CP2 − DD20 per training seed (± s.e. over its episodes): {per_seed}; "
-            f"over the {len(values)} seeds "
-            f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)"
-        )
+        for key, short in ((("consistency", 2), "CP2"), (CALLS_PICK[:2], "CP≤2")):
+            gaps = per_seed_gaps([e for e in entries if e["task"] == task], key)
+            if len(gaps) < 2:
+                continue
+            values = [g for g, _ in gaps.values()]
+            per_seed = ", ".join(f"seed {s} {g:+.1f} ± {se:.1f}" for s, (g, se) in gaps.items())
+            lines.append(
+                f"\n{task}, {short} − DD20 per training seed (± s.e. over its episodes): {per_seed}; "
+                f"over the {len(values)} seeds "
+                f"{statistics.mean(values):+.1f} ± {statistics.stdev(values):.1f} (sample std)"
+            )
     return lines
 
 
@@ -154,6 +161,9 @@ def table(payload: dict) -> str:
     columns = list(COLUMNS)
     if any(e["planner"] == TEACHER_DENOISER[0] for e in entries):
         columns.insert(3, TEACHER_DENOISER)
+    picks = any(e.get("calls_pick") for e in entries)
+    if picks:
+        columns.insert(3, CALLS_PICK)
     timed = {("decision_diffuser", 20): "DD20", ("consistency", 2): "CP2", TEACHER_DENOISER[:2]: "denoiser2"}
     timed = {key: short for key, short in timed.items() if key in {c[:2] for c in columns}}
     head = [
@@ -164,6 +174,7 @@ def table(payload: dict) -> str:
         "w DD20 / CP2",
         *(c[2] for c in columns),
         "CP2 − DD20 ± s.e.",
+        *(["CP≤2 − DD20 ± s.e."] if picks else []),
         "CP2 − BC",
         "ms/action " + " / ".join(timed.values()),
         "paper DD / CP / BC",
@@ -184,13 +195,20 @@ def table(payload: dict) -> str:
                 continue
             mean, std, n = pooled(found)
             means[(planner, steps)] = mean
-            values.append(f"{mean:.1f} ± {std:.1f}")
-        gaps = [
-            "–" if not {("consistency", 2), other} <= set(means) else f"{means[('consistency', 2)] - means[other]:+.1f}"
-            for other in (("decision_diffuser", 20), ("behaviour_cloning", None))
-        ]
-        if gaps[0] != "–":
-            gaps[0] += f" ± {gap_standard_error(rows):.1f}"
+            which = f" (N={','.join(str(e['steps']) for e in found)})" if steps == CALLS_PICK[1] else ""
+            values.append(f"{mean:.1f} ± {std:.1f}{which}")
+        pairs = [(("consistency", 2), ("decision_diffuser", 20))]
+        pairs += [(CALLS_PICK[:2], ("decision_diffuser", 20))] if picks else []
+        pairs += [(("consistency", 2), ("behaviour_cloning", None))]
+        gaps = []
+        for cp, other in pairs:
+            if not {cp, other} <= set(means):
+                gaps.append("–")
+                continue
+            gap = f"{means[cp] - means[other]:+.1f}"
+            if other[0] == "decision_diffuser":
+                gap += f" ± {gap_standard_error(rows, cp):.1f}"
+            gaps.append(gap)
         w = " / ".join(
             ",".join(f"{g:g}" for g in sorted({e["guidance_scale"] for e in cell(rows, p, n) if "guidance_scale" in e}))
             or "–"

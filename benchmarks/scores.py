@@ -12,9 +12,13 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
    default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
    the consistency planner at N = 2 on ``--student-curve-episodes`` episodes;
-4. the evaluation on seed 0 (not the seed that picked the checkpoints): Decision Diffuser N = 20 from the best
-   teacher and the consistency planner N = 1 and 2 from the best student, ``--episodes`` episodes (on
-   ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``: the paper's Figure 2);
+4. each planner's guidance scale (and the consistency times, ``--cp-times``) picked on ``--curve-seed``: DD N = 20,
+   CP N = 2, CP N = 1 on its own (from each schedule's first time), the teacher's guided denoiser scored at CP
+   N = 2's pick (``--teacher-denoiser``); whichever of CP N = 1 and 2 scored higher there is the pick at two calls
+   or fewer (``calls_pick``). Then the evaluation on seed 0 (not the seed that picked the checkpoints): Decision
+   Diffuser N = 20 from the best teacher and the consistency planner N = 1 and 2 from the best student at their
+   picks, ``--episodes`` episodes (on ``--figure-task``, every N of ``--figure-cp-steps`` / ``--figure-dd-steps``:
+   the paper's Figure 2);
 5. behaviour cloning (TorchRL's ``BCLoss``, an MLP) on the same data for as many steps as the best teacher,
    scored on the planners' episodes of seed 0.
 
@@ -69,6 +73,20 @@ def planner_of(result: dict) -> str:
     if result["method"] == "dd":
         return "decision_diffuser"
     return "consistency" if result.get("consistency_function") is None else "teacher_denoiser"
+
+
+# evaluate.py's overrides that call the teacher's guided denoiser once per consistency time (no distillation)
+TEACHER_DENOISER = ("planner.consistency_function=[ode,ode]", "planner.ode_steps=1")
+
+
+def selection_of(result: dict, single_call_selection: bool) -> str:
+    """The key of the selection that picked a final evaluation's w and times ("dd", "cp", "cp1" or
+    "teacher_denoiser"), in the ``guidance_selection`` of :func:`run_task`."""
+    if planner_of(result) == "teacher_denoiser":
+        return "teacher_denoiser"
+    if result["method"] == "cp" and result["num_steps"] == 1 and single_call_selection:
+        return "cp1"
+    return result["method"]
 
 
 def run(cmd: list[str], log: Path) -> None:
@@ -178,23 +196,46 @@ def select_guidance(
     args,
     log: Path,
     schedules: list[list[float] | None] = (None,),
+    num_steps: int = 2,
 ):
-    """The guidance scale of ``method`` ("cp": N = 2, "dd": N = 20) and, for "cp", the consistency times among
-    ``schedules`` (``None``: the default times) that score best together on the curve seed over
-    ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every pair's score: ``(w, times,
-    points)``. One scale and one schedule are returned as they are, unscored."""
+    """The guidance scale of ``method`` ("cp": N = ``num_steps``, "dd": N = 20) and, for "cp", the consistency times
+    among ``schedules`` (``None``: the default times; each of ``num_steps`` times) that score best together on the
+    curve seed over ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every pair's score:
+    ``(w, times, points)``. One scale and one schedule are returned as they are, unscored."""
     schedules = list(schedules) if method == "cp" else [None]
     if len(scales) == 1 and len(schedules) == 1:
         return float(scales[0]), schedules[0], []
-    steps = ([2], []) if method == "cp" else ([], [20])
+    steps = ([num_steps], []) if method == "cp" else ([], [20])
     episodes = args.cp_guidance_episodes if method == "cp" else args.guidance_episodes
     points = []
     for times in schedules:
         for w in scales:
             results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w, times)
-            points.append({"guidance_scale": float(w), "times": times, **_score(results, args.curve_seed)})
+            n = steps[0][0] if steps[0] else 20
+            points.append({"guidance_scale": float(w), "times": times, "steps": n, **_score(results, args.curve_seed)})
     best = max(points, key=lambda p: p["normalized_score_mean"])
     return best["guidance_scale"], best["times"], points
+
+
+def single_call_starts(schedules: list[list[float] | None]) -> list[list[float] | None]:
+    """The N = 1 candidates of the N = 2 schedules: each one's first time (``None``, the default times, starts at
+    ``sigma_max``), in order, once each."""
+    starts = []
+    for times in schedules:
+        start = None if times is None else list(times[:1])
+        if start not in starts:
+            starts.append(start)
+    return starts
+
+
+def calls_pick(one: list[dict], two: list[dict]) -> int | None:
+    """The consistency planner's N at two network calls or fewer: 1 or 2, whichever selection (N = 1's points
+    ``one``, N = 2's ``two``, each scored on the curve seed) holds the higher score; ``None`` unless both are
+    scored. A tie goes to N = 1, the cheaper."""
+    if not one or not two:
+        return None
+    best = {n: max(p["normalized_score_mean"] for p in points) for n, points in ((1, one), (2, two))}
+    return 1 if best[1] >= best[2] else 2
 
 
 def chunk_rise(a: dict, b: dict) -> dict:
@@ -613,27 +654,56 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     w_dd, _, dd_selection = select_guidance(
         best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log
     )
+    k = best_student["step"]
+    schedules = [None, *args.cp_times] if args.cp_default_times else args.cp_times
     w_cp, times, cp_selection = select_guidance(
-        student_ckpt,
-        root / f"guidance_cp_step{best_student['step']}",
-        "cp",
-        args.cp_guidance_scales,
-        args,
-        log,
-        [None, *args.cp_times] if args.cp_default_times else args.cp_times,
+        student_ckpt, root / f"guidance_cp_step{k}", "cp", args.cp_guidance_scales, args, log, schedules
     )
-    record_progress(out, task, seed, guidance_selection={"dd": dd_selection, "cp": cp_selection})
-    cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    cp_eval = root / f"eval_cp_step{best_student['step']}"
-    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
-    if times is None:
-        finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None, ()))
-    else:  # N = 2 at the picked times, N = 1 from their first time, any other N of the figure on the Karras grid
-        # from that first time (evaluate.py's planner.sigma_max)
-        finals += [
-            (student_ckpt, cp_eval, [2], [], w_cp, times, ()),
-            (student_ckpt, cp_eval, [1], [], w_cp, times[:1], ()),
+    selection = {"dd": dd_selection, "cp": cp_selection}
+    if args.cp_single_call_selection:  # N = 1's own w and first time, from the N = 2 schedules' first times
+        w_one, start, selection["cp1"] = select_guidance(
+            student_ckpt,
+            root / f"guidance_cp1_step{k}",
+            "cp",
+            args.cp_guidance_scales,
+            args,
+            log,
+            single_call_starts(schedules),
+            num_steps=1,
+        )
+    picked_calls = calls_pick(selection.get("cp1", []), cp_selection)
+    if args.teacher_denoiser:  # the teacher's denoiser at the student's pick on the same seed: the baseline there
+        denoiser = evaluate(
+            student_ckpt,
+            root / f"guidance_teacher_denoiser_step{k}",
+            args,
+            [2],
+            [],
+            args.cp_guidance_episodes,
+            log,
+            args.curve_seed,
+            w_cp,
+            times,
+            overrides=TEACHER_DENOISER,
+        )
+        selection["teacher_denoiser"] = [
+            {"guidance_scale": w_cp, "times": times, "steps": 2, **_score(denoiser, args.curve_seed)}
         ]
+    record_progress(out, task, seed, guidance_selection=selection)
+    cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
+    cp_eval = root / f"eval_cp_step{k}"
+    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
+    if args.cp_single_call_selection:  # N = 1 at its own pick, in a folder of its own
+        cp_steps = [n for n in cp_steps if n != 1]
+        finals.append((student_ckpt, root / f"eval_cp1_step{k}", [1], [], w_one, start, ()))
+    if times is None:
+        if cp_steps:
+            finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None, ()))
+    else:  # N = 2 at the picked times, N = 1 from their first time (unless picked on its own), any other N of the
+        # figure on the Karras grid from that first time (evaluate.py's planner.sigma_max)
+        finals.append((student_ckpt, cp_eval, [2], [], w_cp, times, ()))
+        if 1 in cp_steps:
+            finals.append((student_ckpt, cp_eval, [1], [], w_cp, times[:1], ()))
         others = [n for n in cp_steps if n not in (1, 2)]
         if others:
             grid = (f"planner.sigma_max={times[0]}",)
@@ -649,7 +719,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
         results += evaluate(
             student_ckpt,
-            root / f"eval_teacher_denoiser_step{best_student['step']}",
+            root / f"eval_teacher_denoiser_step{k}",
             args,
             [2],
             [],
@@ -657,10 +727,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             log,
             guidance_scale=w_cp,
             times=times,
-            overrides=("planner.consistency_function=[ode,ode]", "planner.ode_steps=1"),
+            overrides=TEACHER_DENOISER,
         )
         record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
-    selection = {"cp": cp_selection, "dd": dd_selection}
     bc = behaviour_cloning(
         task, seed, best["step"], best_ckpt, args.episodes, work / "bc.json", args.max_episode_steps, args.eval_envs
     )
@@ -690,8 +759,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "distill_steps": best_student["step"] if planner_of(r) == "consistency" else None,
             "teacher_batch_size": teacher_batch,
             "stopped": stops,
-            # the teacher's denoiser takes the student's pick (w and times) as it is
-            "guidance_selection": selection[r["method"]] if planner_of(r) != "teacher_denoiser" else [],
+            # the teacher's denoiser takes the student's pick (w and times) as it is: its one point on that seed
+            "guidance_selection": selection.get(selection_of(r, args.cp_single_call_selection), []),
+            **({"calls_pick": True} if planner_of(r) == "consistency" and r["num_steps"] == picked_calls else {}),
             **episodes_of(task, r),
         }
         for r in results
@@ -955,6 +1025,14 @@ def main(argv=None):
         "only, e.g. a schedule picked on another seed and held fixed)",
     )
     parser.add_argument(
+        "--cp-single-call-selection",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="pick the consistency planner's N = 1 on --curve-seed on its own (every --cp-guidance-scales w, from "
+        "each schedule's first time) and mark whichever of N = 1 and N = 2 scored higher there as the pick at two "
+        "calls or fewer (calls_pick); --no-cp-single-call-selection: N = 1 at N = 2's w from its first time",
+    )
+    parser.add_argument(
         "--teacher-denoiser",
         action="store_true",
         help="also evaluate the teacher's guided denoiser called at the student's picked w and times (N = 2, no "
@@ -1043,6 +1121,7 @@ def main(argv=None):
                 "cp_guidance_episodes",
                 "cp_times",
                 "cp_default_times",
+                "cp_single_call_selection",
                 "teacher_denoiser",
                 "figure_task",
                 "figure_cp_steps",

@@ -207,6 +207,32 @@ def test_report_adds_the_teacher_denoiser_column_only_where_measured():
     assert cells[-2].endswith(" / 58")
 
 
+def test_report_adds_the_pick_at_two_calls_or_fewer_where_marked():
+    """Per training seed the CP entry marked calls_pick (N = 1 on seed 0, N = 2 on seed 1 here): its column pools
+    them, its gap to DD N=20 is over the seeds' gaps, and each seed's gap has a line."""
+    import numpy as np
+
+    report = _load("report")
+    payload, episodes = _payload()
+    assert "CP ≤2" not in report.table(payload)  # nothing marked: no column
+    for e in payload["entries"]:
+        if e["planner"] == "consistency" and (e["seeds"], e["steps"]) in (([0], 1), ([1], 2)):
+            e["calls_pick"] = True
+    lines = report.table(payload).splitlines()
+    head = [c.strip() for c in lines[0].split("|")[1:-1]]
+    assert head.index("CP ≤2 calls") == head.index("CP N=2") + 1 and "CP≤2 − DD20 ± s.e." in head
+    cells = [c.strip() for c in next(line for line in lines if line.startswith("| hopper")).split("|")[1:-1]]
+    picked = [episodes[("consistency", 1)][0], episodes[("consistency", 2)][1]]
+    pick = np.mean([a.mean() for a in picked])
+    assert cells[head.index("CP ≤2 calls")] == f"{pick:.1f} ± {np.concatenate(picked).std():.1f} (N=1,2)"
+    dd = [episodes[("decision_diffuser", 20)][s].mean() for s in (0, 1)]
+    gaps = [picked[s].mean() - dd[s] for s in (0, 1)]
+    se = np.std(gaps, ddof=1) / np.sqrt(2)
+    assert cells[head.index("CP≤2 − DD20 ± s.e.")] == f"{pick - np.mean(dd):+.1f} ± {se:.1f}"
+    assert any(line.startswith("hopper-medium-expert, CP≤2 − DD20 per training seed") for line in lines)
+    assert any(line.startswith("hopper-medium-expert, CP2 − DD20 per training seed") for line in lines)
+
+
 def test_report_merges_files_a_later_seed_run_replacing_the_earlier(tmp_path):
     report = _load("report")
     old, _ = _payload()
@@ -364,21 +390,30 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
     cp = [e for e in result["entries"] if e["planner"] == "consistency"]
     dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
     for e in cp:  # w and the times picked together on the curve seed, two episodes each, the table's rows at the pick
+        # (N = 1 on its own, from the first time of each schedule; N = 3 from N = 2's pick)
+        n = 1 if e["steps"] == 1 else 2
         assert [p["guidance_scale"] for p in e["guidance_selection"]] == [0.5, 1.0]
-        assert [p["times"] for p in e["guidance_selection"]] == [[5.0, 0.63], [5.0, 0.63]]
+        assert [p["times"] for p in e["guidance_selection"]] == [[5.0, 0.63][:n]] * 2
+        assert all(p["steps"] == n for p in e["guidance_selection"])
         assert all(p["eval_seed"] == 1000 and p["episodes"] == 2 for p in e["guidance_selection"])
         best = max(e["guidance_selection"], key=lambda p: p["normalized_score_mean"])
         assert e["guidance_scale"] == best["guidance_scale"]
-        if e["steps"] < 3:  # N = 2 at the picked times, N = 1 from the first of them
-            assert e["times"] == best["times"][: e["steps"]]
+        if e["steps"] < 3:  # N = 2 at the picked times, N = 1 from its picked first time
+            assert e["times"] == best["times"]
         else:  # any other N on the Karras grid from the first of them
             assert "times" not in e and e["sigma_max"] == best["times"][0]
         assert len(e["consistency_times"]) == e["steps"] and e["consistency_times"][0] == best["times"][0]
+    # the pick at two calls or fewer: the N whose selection scored higher on the curve seed (a tie: N = 1)
+    (pick,) = [e for e in cp if e.get("calls_pick")]
+    best = {e["steps"]: max(p["normalized_score_mean"] for p in e["guidance_selection"]) for e in cp if e["steps"] < 3}
+    assert pick["steps"] == (1 if best[1] >= best[2] else 2)
     assert result["settings"]["cp_times"] == [[5.0, 0.63]] and result["settings"]["teacher_denoiser"]
     (denoiser,) = [e for e in result["entries"] if e["planner"] == "teacher_denoiser"]  # at the student's pick
     cp2 = next(e for e in cp if e["steps"] == 2)
     assert (denoiser["guidance_scale"], denoiser.get("times")) == (cp2["guidance_scale"], cp2.get("times"))
-    assert denoiser["distill_steps"] is None and denoiser["guidance_selection"] == []
+    assert denoiser["distill_steps"] is None and "calls_pick" not in denoiser
+    (point,) = denoiser["guidance_selection"]  # scored once on the curve seed, at the pick, beside the student's points
+    assert (point["guidance_scale"], point["times"], point["eval_seed"]) == (cp2["guidance_scale"], cp2["times"], 1000)
     assert dd[0]["guidance_selection"] == [] and dd[0]["guidance_scale"] == 1.0
     run_dir = work / "pointmaze-umaze" / "seed0"
     assert {p.name for p in (run_dir / "teacher").glob("step*.pt")} == {"step2.pt", "step4.pt"}
@@ -459,6 +494,20 @@ def test_schedule_points_are_parsed_with_errors_that_name_them():
     for bad in ("cp:1,5", "cp:5:ode", "cp:5,1:ode:3", "xx:3", "dd:two@5"):
         with pytest.raises(ValueError, match=bad.split(":")[0]):
             schedules.parse_point(bad)
+
+
+def test_single_call_candidates_and_the_pick_at_two_calls_or_fewer():
+    scores = _load("scores")
+    assert scores.single_call_starts([None, [5.0, 0.63], [2.5, 0.6], [5.0, 1.38]]) == [None, [5.0], [2.5]]
+    assert scores.single_call_starts([[5.0, 0.63]]) == [[5.0]]
+
+    def points(*means):
+        return [{"normalized_score_mean": m} for m in means]
+
+    assert scores.calls_pick(points(90.0, 107.6), points(98.2, 95.0)) == 1  # seed 0's student on seed 1000
+    assert scores.calls_pick(points(90.0), points(98.2, 95.0)) == 2
+    assert scores.calls_pick(points(98.2), points(98.2)) == 1  # a tie: the cheaper
+    assert scores.calls_pick([], points(98.2)) is None  # an unscored selection (one w, one schedule): no pick
 
 
 def test_plateau_rule_against_its_standard_error():
