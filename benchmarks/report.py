@@ -195,7 +195,11 @@ def table(payload: dict) -> str:
                 continue
             mean, std, n = pooled(found)
             means[(planner, steps)] = mean
-            which = f" (N={','.join(str(e['steps']) for e in found)})" if steps == CALLS_PICK[1] else ""
+            which = ""
+            if steps == CALLS_PICK[1]:  # the N picked per seed, and the seeds where not every seed has a pick
+                picked = sorted({s for e in found for s in e["seeds"]})
+                which = f" (N={','.join(str(e['steps']) for e in found)}"
+                which += ")" if picked == seeds else f"; seeds {','.join(map(str, picked))})"
             values.append(f"{mean:.1f} ± {std:.1f}{which}")
         pairs = [(("consistency", 2), ("decision_diffuser", 20))]
         pairs += [(CALLS_PICK[:2], ("decision_diffuser", 20))] if picks else []

@@ -231,6 +231,11 @@ def test_report_adds_the_pick_at_two_calls_or_fewer_where_marked():
     assert cells[head.index("CP≤2 − DD20 ± s.e.")] == f"{pick - np.mean(dd):+.1f} ± {se:.1f}"
     assert any(line.startswith("hopper-medium-expert, CP≤2 − DD20 per training seed") for line in lines)
     assert any(line.startswith("hopper-medium-expert, CP2 − DD20 per training seed") for line in lines)
+    for e in payload["entries"]:
+        if e["seeds"] == [1]:
+            e.pop("calls_pick", None)
+    row = next(line for line in report.table(payload).splitlines() if line.startswith("| hopper"))
+    assert f"| {picked[0].mean():.1f} ± {picked[0].std():.1f} (N=1; seeds 0) |" in row  # seed 1 has no pick
 
 
 def test_report_merges_files_a_later_seed_run_replacing_the_earlier(tmp_path):
