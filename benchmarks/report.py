@@ -189,7 +189,7 @@ def table(payload: dict) -> str:
         )
         values, means = [], {}
         for planner, steps, _ in columns:
-            found = cell(rows, planner, steps)
+            found = sorted(cell(rows, planner, steps), key=lambda e: e["seeds"])
             if not found:
                 values.append("–")
                 continue
@@ -209,10 +209,12 @@ def table(payload: dict) -> str:
             if not {cp, other} <= set(means):
                 gaps.append("–")
                 continue
-            gap = f"{means[cp] - means[other]:+.1f}"
-            if other[0] == "decision_diffuser":
-                gap += f" ± {gap_standard_error(rows, cp):.1f}"
-            gaps.append(gap)
+            if other[0] == "decision_diffuser":  # over the training seeds that have both (the mean of their gaps)
+                by_seed = [g for g, _ in per_seed_gaps(rows, cp).values()]
+                gap = statistics.mean(by_seed) if by_seed else means[cp] - means[other]
+                gaps.append(f"{gap:+.1f} ± {gap_standard_error(rows, cp):.1f}")
+            else:
+                gaps.append(f"{means[cp] - means[other]:+.1f}")
         w = " / ".join(
             ",".join(f"{g:g}" for g in sorted({e["guidance_scale"] for e in cell(rows, p, n) if "guidance_scale" in e}))
             or "–"

@@ -236,6 +236,7 @@ def test_report_adds_the_pick_at_two_calls_or_fewer_where_marked():
             e.pop("calls_pick", None)
     row = next(line for line in report.table(payload).splitlines() if line.startswith("| hopper"))
     assert f"| {picked[0].mean():.1f} ± {picked[0].std():.1f} (N=1; seeds 0) |" in row  # seed 1 has no pick
+    assert f"| {gaps[0]:+.1f} ± " in row  # the gap over the seeds with both: seed 0's, not against both seeds' DD
 
 
 def test_report_merges_files_a_later_seed_run_replacing_the_earlier(tmp_path):
