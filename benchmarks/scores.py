@@ -238,6 +238,29 @@ def calls_pick(one: list[dict], two: list[dict]) -> int | None:
     return 1 if best[1] >= best[2] else 2
 
 
+def student_evaluations(
+    step: int, cp_steps: list[int], w: float, times: list[float] | None, one: tuple | None = None
+) -> list[tuple]:
+    """The student's evaluations on the table's seed, ``(folder, Ns, w, times, overrides)`` for :func:`evaluate`:
+    N = 2 at its pick (``w``, ``times``; on the default times, ``None``, every N of ``cp_steps`` with it); N = 1 at
+    its own pick ``one = (w, times)`` where given, else at N = 2's w from its first time; with explicit times every
+    other N on the Karras grid from their first time (evaluate.py's ``planner.sigma_max``)."""
+    evaluations = []
+    if one is not None:
+        cp_steps = [n for n in cp_steps if n != 1]
+        evaluations.append((f"eval_cp1_step{step}", [1], one[0], one[1], ()))
+    if times is None:
+        return evaluations + ([(f"eval_cp_step{step}", cp_steps, w, None, ())] if cp_steps else [])
+    evaluations.append((f"eval_cp_step{step}", [2], w, times, ()))
+    if 1 in cp_steps:
+        evaluations.append((f"eval_cp_step{step}", [1], w, times[:1], ()))
+    others = [n for n in cp_steps if n not in (1, 2)]
+    if others:
+        grid = (f"planner.sigma_max={times[0]}",)
+        evaluations.append((f"eval_cp_step{step}_from{times[0]:g}", others, w, None, grid))
+    return evaluations
+
+
 def chunk_rise(a: dict, b: dict) -> dict:
     """From curve point ``a`` to the next one ``b``: the score's ``rise`` with ``rise_se``, the standard error of the
     difference (each point's ``std / sqrt(episodes)``, episodes independent), and where both points carry the
@@ -656,11 +679,13 @@ def run_task(task: str, seed: int, args) -> list[dict]:
     )
     k = best_student["step"]
     schedules = [None, *args.cp_times] if args.cp_default_times else args.cp_times
+    cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
+    single = args.cp_single_call_selection and 1 in cp_steps
     w_cp, times, cp_selection = select_guidance(
         student_ckpt, root / f"guidance_cp_step{k}", "cp", args.cp_guidance_scales, args, log, schedules
     )
     selection = {"dd": dd_selection, "cp": cp_selection}
-    if args.cp_single_call_selection:  # N = 1's own w and first time, from the N = 2 schedules' first times
+    if single:  # N = 1's own w and first time, from the N = 2 schedules' first times
         w_one, start, selection["cp1"] = select_guidance(
             student_ckpt,
             root / f"guidance_cp1_step{k}",
@@ -690,26 +715,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             {"guidance_scale": w_cp, "times": times, "steps": 2, **_score(denoiser, args.curve_seed)}
         ]
     record_progress(out, task, seed, guidance_selection=selection)
-    cp_steps, dd_steps = (args.figure_cp_steps, args.figure_dd_steps) if task == args.figure_task else ([1, 2], [20])
-    cp_eval = root / f"eval_cp_step{k}"
     finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
-    if args.cp_single_call_selection:  # N = 1 at its own pick, in a folder of its own
-        cp_steps = [n for n in cp_steps if n != 1]
-        finals.append((student_ckpt, root / f"eval_cp1_step{k}", [1], [], w_one, start, ()))
-    if times is None:
-        if cp_steps:
-            finals.append((student_ckpt, cp_eval, cp_steps, [], w_cp, None, ()))
-    else:  # N = 2 at the picked times, N = 1 from their first time (unless picked on its own), any other N of the
-        # figure on the Karras grid from that first time (evaluate.py's planner.sigma_max)
-        finals.append((student_ckpt, cp_eval, [2], [], w_cp, times, ()))
-        if 1 in cp_steps:
-            finals.append((student_ckpt, cp_eval, [1], [], w_cp, times[:1], ()))
-        others = [n for n in cp_steps if n not in (1, 2)]
-        if others:
-            grid = (f"planner.sigma_max={times[0]}",)
-            finals.append(
-                (student_ckpt, cp_eval.with_name(f"{cp_eval.name}_from{times[0]:g}"), others, [], w_cp, None, grid)
-            )
+    for name, cps, w, t, extra in student_evaluations(k, cp_steps, w_cp, times, (w_one, start) if single else None):
+        finals.append((student_ckpt, root / name, cps, [], w, t, extra))
     results = []
     for checkpoint, out_dir, cps, dds, w, t, extra in finals:
         results += evaluate(
@@ -760,7 +768,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             "teacher_batch_size": teacher_batch,
             "stopped": stops,
             # the teacher's denoiser takes the student's pick (w and times) as it is: its one point on that seed
-            "guidance_selection": selection.get(selection_of(r, args.cp_single_call_selection), []),
+            "guidance_selection": selection.get(selection_of(r, single), []),
             **({"calls_pick": True} if planner_of(r) == "consistency" and r["num_steps"] == picked_calls else {}),
             **episodes_of(task, r),
         }

@@ -516,6 +516,25 @@ def test_single_call_candidates_and_the_pick_at_two_calls_or_fewer():
     assert scores.calls_pick([], points(98.2)) is None  # an unscored selection (one w, one schedule): no pick
 
 
+def test_student_evaluations_at_each_pick():
+    scores = _load("scores")
+    plan = scores.student_evaluations
+    assert plan(7, [1, 2], 2.0, None) == [("eval_cp_step7", [1, 2], 2.0, None, ())]  # the default times: one call
+    assert plan(7, [1, 2, 4], 2.0, None, (6.0, None)) == [
+        ("eval_cp1_step7", [1], 6.0, None, ()),  # N = 1 at its own w, in a folder of its own
+        ("eval_cp_step7", [2, 4], 2.0, None, ()),
+    ]
+    assert plan(7, [1, 2, 4, 8], 2.0, [5.0, 0.63]) == [
+        ("eval_cp_step7", [2], 2.0, [5.0, 0.63], ()),
+        ("eval_cp_step7", [1], 2.0, [5.0], ()),  # from N = 2's first time
+        ("eval_cp_step7_from5", [4, 8], 2.0, None, ("planner.sigma_max=5.0",)),
+    ]
+    assert plan(7, [1, 2], 2.0, [5.0, 0.63], (6.0, [2.5])) == [
+        ("eval_cp1_step7", [1], 6.0, [2.5], ()),
+        ("eval_cp_step7", [2], 2.0, [5.0, 0.63], ()),
+    ]
+
+
 def test_plateau_rule_against_its_standard_error():
     scores = _load("scores")
 
