@@ -9,8 +9,10 @@
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
 episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed, each
 with its standard error over its episodes (paired episode by episode where the entries kept their
-``episode_scores``). The paper's numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference
-only: ours are measured on D4RL-style data generated here on Gymnasium v5 and PointMaze.
+``episode_scores``). Where entries are marked ``calls_pick`` (``benchmarks/scores.py``: whichever of CP N=1 and 2
+scored higher on the selection seed), a "CP ≤2 calls" column and its gap to DD N=20 stand beside. The paper's
+numbers (D4RL v2 files, GPU, 150 planning seeds) stand beside ours for reference only: ours are measured on
+D4RL-style data generated here on Gymnasium v5 and PointMaze.
 """
 
 from __future__ import annotations
