@@ -76,7 +76,7 @@ def planner_of(result: dict) -> str:
 
 
 # evaluate.py's overrides that call the teacher's guided denoiser once per consistency time (no distillation)
-TEACHER_DENOISER = ("planner.consistency_function=[ode,ode]", "planner.ode_steps=1")
+DENOISER_OVERRIDES = ("planner.consistency_function=[ode,ode]", "planner.ode_steps=1")
 
 
 def selection_of(result: dict, single_call_selection: bool) -> str:
@@ -205,14 +205,14 @@ def select_guidance(
     schedules = list(schedules) if method == "cp" else [None]
     if len(scales) == 1 and len(schedules) == 1:
         return float(scales[0]), schedules[0], []
-    steps = ([num_steps], []) if method == "cp" else ([], [20])
+    n = num_steps if method == "cp" else 20
+    steps = ([n], []) if method == "cp" else ([], [n])
     episodes = args.cp_guidance_episodes if method == "cp" else args.guidance_episodes
     points = []
     for times in schedules:
         for w in scales:
             results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w, times)
-            n = steps[0][0] if steps[0] else 20
-            points.append({"guidance_scale": float(w), "times": times, "steps": n, **_score(results, args.curve_seed)})
+            points.append(selection_point(results, args.curve_seed, w, times, n))
     best = max(points, key=lambda p: p["normalized_score_mean"])
     return best["guidance_scale"], best["times"], points
 
@@ -489,6 +489,11 @@ def _score(results: list[dict], seed: int) -> dict:
     }
 
 
+def selection_point(results: list[dict], seed: int, w: float, times: list[float] | None, steps: int) -> dict:
+    """One point of a selection on the curve seed: its w, times and N beside its score (:func:`_score`)."""
+    return {"guidance_scale": float(w), "times": times, "steps": steps, **_score(results, seed)}
+
+
 def behaviour_cloning(
     task: str,
     seed: int,
@@ -709,11 +714,9 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             args.curve_seed,
             w_cp,
             times,
-            overrides=TEACHER_DENOISER,
+            overrides=DENOISER_OVERRIDES,
         )
-        selection["teacher_denoiser"] = [
-            {"guidance_scale": w_cp, "times": times, "steps": 2, **_score(denoiser, args.curve_seed)}
-        ]
+        selection["teacher_denoiser"] = [selection_point(denoiser, args.curve_seed, w_cp, times, 2)]
     record_progress(out, task, seed, guidance_selection=selection)
     finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
     for name, cps, w, t, extra in student_evaluations(k, cp_steps, w_cp, times, (w_one, start) if single else None):
@@ -735,7 +738,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
             log,
             guidance_scale=w_cp,
             times=times,
-            overrides=TEACHER_DENOISER,
+            overrides=DENOISER_OVERRIDES,
         )
         record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     bc = behaviour_cloning(
@@ -992,7 +995,8 @@ def main(argv=None):
         nargs="+",
         type=float,
         default=[1.0],
-        help="guidance scales w tried for the consistency planner (N = 2) on --curve-seed; the best is evaluated "
+        help="guidance scales w tried for the consistency planner (N = 2, and N = 1 on its own) on --curve-seed; "
+        "the best is evaluated "
         "on seed 0 (one value: no selection). Keep them inside the distilled range (loss.guidance_scale_max)",
     )
     parser.add_argument(
