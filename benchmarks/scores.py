@@ -996,8 +996,8 @@ def main(argv=None):
         type=float,
         default=[1.0],
         help="guidance scales w tried for the consistency planner (N = 2, and N = 1 on its own) on --curve-seed; "
-        "the best is evaluated "
-        "on seed 0 (one value: no selection). Keep them inside the distilled range (loss.guidance_scale_max)",
+        "the best is evaluated on seed 0 (one value: no selection). Keep them inside the distilled range "
+        "(loss.guidance_scale_max)",
     )
     parser.add_argument(
         "--dd-guidance-scales",
