@@ -5,6 +5,7 @@
     python benchmarks/report.py --scores benchmarks/results/scores_long.json --block scores-long-table \
         --readme docs/results.md                               # the long preset's table, its own block
     python benchmarks/report.py --scores A.json B.json          # B's (task, training seed) runs replace A's
+    python benchmarks/report.py --scores A.json --figure A.png  # also draw every seed's score per planner
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
 episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed, each
@@ -249,6 +250,57 @@ def table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+FIGURE_COLUMNS = (COLUMNS[0], COLUMNS[2], CALLS_PICK, COLUMNS[1], TEACHER_DENOISER, COLUMNS[3])
+
+
+def seed_points(rows: list[dict]) -> dict[str, list[tuple[int, float, float]]]:
+    """Per column label, every single-seed entry of one task as (training seed, mean, s.e. = std / sqrt(episodes)),
+    in seed order; columns without entries are left out."""
+    points = {}
+    for planner, steps, label in FIGURE_COLUMNS:
+        found = sorted((e for e in cell(rows, planner, steps) if len(e["seeds"]) == 1), key=lambda e: e["seeds"])
+        if found:
+            points[label] = [
+                (e["seeds"][0], e["normalized_score_mean"], e["normalized_score_std"] / math.sqrt(e["episodes"]))
+                for e in found
+            ]
+    return points
+
+
+def figure(payload: dict, path: Path) -> None:
+    """Every training seed's score per planner (:func:`seed_points`), one panel per task, so that the seed-to-seed
+    spread and each seed's noise are seen together; dashed lines are each planner's mean over the seeds. Written
+    atomically (a temporary file, then a rename)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = payload["entries"]
+    tasks = [t for t in PAPER if any(e["task"] == t for e in entries)]
+    tasks += sorted({e["task"] for e in entries} - set(tasks))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(2.6 + 3.6 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        rows = [e for e in entries if e["task"] == task]
+        seeds = sorted({s for e in rows for s in e["seeds"]})
+        points = seed_points(rows)
+        width = 0.8 / max(len(points), 1)
+        for k, (label, found) in enumerate(points.items()):
+            seed, mean, se = zip(*found)
+            x = [seeds.index(s) - 0.4 + (k + 0.5) * width for s in seed]
+            bars = ax.errorbar(x, mean, yerr=se, fmt="o", ms=4, capsize=2, label=label)
+            ax.axhline(statistics.mean(mean), color=bars[0].get_color(), ls="--", lw=0.8, alpha=0.6)
+        ax.set_xticks(range(len(seeds)), [f"seed {s}" for s in seeds])
+        ax.set(title=task, ylabel="normalised score (mean ± s.e.)")
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    episodes = "/".join(map(str, sorted({e["episodes"] for e in entries})))
+    fig.suptitle(f"{episodes} episodes per planner and training seed; D4RL-style data generated here", fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, dpi=120, format=path.suffix.lstrip(".") or "png"), binary=True)
+    plt.close(fig)
+
+
 def merge(payloads: list[dict]) -> dict:
     """One payload of several results files: a later file's entries replace an earlier one's of the same task and
     training seeds (a seed trained again, e.g. to its plateau); the date is the latest file's."""
@@ -280,13 +332,17 @@ def main(argv=None) -> str:
     )
     parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
     parser.add_argument("--block", default="scores-table", help="the name in the block's markers")
+    parser.add_argument("--figure", default=None, help="also draw every training seed's score per planner here (.png)")
     args = parser.parse_args(argv)
     payloads = []
     for path in map(Path, args.scores):
         if not path.is_file():
             raise FileNotFoundError(f"{path} does not exist: run benchmarks/scores.py first")
         payloads.append(json.loads(path.read_text()))
-    text = table(merge(payloads))
+    merged = merge(payloads)
+    text = table(merged)
+    if args.figure:
+        figure(merged, Path(args.figure))
     if args.readme:
         rewrite_readme(Path(args.readme), text, args.block)
     else:

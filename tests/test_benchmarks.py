@@ -1335,3 +1335,21 @@ def test_over_n_puts_the_figure_together_from_several_runs(tmp_path):
         over_n.main(["--results", str(grid), str(other), "--out", str(tmp_path / "x.json")])
     with pytest.raises(ValueError, match="--reference dd:5"):
         over_n.main(["--results", str(dd), "--reference", "dd:5", "--out", str(tmp_path / "x.json")])
+
+
+def test_report_figure_draws_every_seed_with_its_standard_error(tmp_path):
+    import numpy as np
+
+    report = _load("report")
+    payload, episodes = _payload()
+    points = report.seed_points(payload["entries"])
+    assert list(points) == ["DD N=20", "CP N=2", "CP N=1", "BC"]  # no denoiser, no pick: not drawn
+    for (planner, steps), arrays in episodes.items():
+        label = next(c[2] for c in report.COLUMNS if c[:2] == (planner, steps))
+        expected = [(s, a.mean(), a.std() / np.sqrt(len(a))) for s, a in enumerate(arrays)]
+        assert np.allclose(points[label], expected)
+    scores = tmp_path / "scores.json"
+    scores.write_text(json.dumps(payload))
+    report.main(["--scores", str(scores), "--figure", str(tmp_path / "seeds.png")])
+    assert (tmp_path / "seeds.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scores.json", "seeds.png"]  # no temporary file left
