@@ -6,6 +6,7 @@
         --readme docs/results.md                               # the long preset's table, its own block
     python benchmarks/report.py --scores A.json B.json          # B's (task, training seed) runs replace A's
     python benchmarks/report.py --scores A.json --figure A.png  # also draw every seed's score per planner
+    python benchmarks/report.py --scores A.json --breakdown 80  # also each seed's episodes: under 80, and the rest
 
 Scores are the mean normalised score of the per-seed means; ``±`` is the standard deviation over all evaluation
 episodes of all seeds pooled. Tasks trained on several seeds get a line of CP N=2 minus DD N=20 seed by seed, each
@@ -301,6 +302,30 @@ def figure(payload: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def breakdown(payload: dict, threshold: float) -> str:
+    """Where a mean comes from, as a markdown table: per task, training seed and planner (single-seed entries that
+    kept their ``episode_scores``), the median episode, the episodes scoring under ``threshold`` (the falls and
+    stalls) and the mean of the others (the pace of the episodes that ran)."""
+    lines = [
+        f"| task | training seed | planner | mean | median | episodes under {threshold:g} | mean of the others |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for task in sorted({e["task"] for e in payload["entries"]}):
+        rows = [e for e in payload["entries"] if e["task"] == task and e.get("episode_scores")]
+        for seed in sorted({e["seeds"][0] for e in rows if len(e["seeds"]) == 1}):
+            for planner, steps, label in (COLUMNS[0], COLUMNS[2], COLUMNS[1], TEACHER_DENOISER, COLUMNS[3]):
+                for entry in cell([e for e in rows if e["seeds"] == [seed]], planner, steps):
+                    scores = entry["episode_scores"]
+                    rest = [x for x in scores if x >= threshold]
+                    under = len(scores) - len(rest)
+                    lines.append(
+                        f"| {task} | {seed} | {label} | {statistics.mean(scores):.1f} | "
+                        f"{statistics.median(scores):.1f} | {under} / {len(scores)} | "
+                        f"{f'{statistics.mean(rest):.1f}' if rest else '-'} |"
+                    )
+    return "\n".join(lines)
+
+
 def merge(payloads: list[dict]) -> dict:
     """One payload of several results files: a later file's entries replace an earlier one's of the same task and
     training seeds (a seed trained again, e.g. to its plateau); the date is the latest file's."""
@@ -333,6 +358,14 @@ def main(argv=None) -> str:
     parser.add_argument("--readme", default=None, help="rewrite this markdown file's table block (docs/results.md)")
     parser.add_argument("--block", default="scores-table", help="the name in the block's markers")
     parser.add_argument("--figure", default=None, help="also draw every training seed's score per planner here (.png)")
+    parser.add_argument(
+        "--breakdown",
+        type=float,
+        default=None,
+        metavar="SCORE",
+        help="also each training seed's episodes per planner: median, how many score under SCORE, the others' mean "
+        "(printed, or with --readme its block '<block>-episodes')",
+    )
     args = parser.parse_args(argv)
     payloads = []
     for path in map(Path, args.scores):
@@ -343,10 +376,13 @@ def main(argv=None) -> str:
     text = table(merged)
     if args.figure:
         figure(merged, Path(args.figure))
+    episodes = None if args.breakdown is None else breakdown(merged, args.breakdown)
     if args.readme:
         rewrite_readme(Path(args.readme), text, args.block)
+        if episodes is not None:
+            rewrite_readme(Path(args.readme), episodes, f"{args.block}-episodes")
     else:
-        print(text)
+        print(text if episodes is None else f"{text}\n\n{episodes}")
     return text
 
 

@@ -1353,3 +1353,29 @@ def test_report_figure_draws_every_seed_with_its_standard_error(tmp_path):
     report.main(["--scores", str(scores), "--figure", str(tmp_path / "seeds.png")])
     assert (tmp_path / "seeds.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scores.json", "seeds.png"]  # no temporary file left
+
+
+def test_report_breakdown_splits_each_seeds_episodes_at_the_threshold(tmp_path):
+    report = _load("report")
+    payload, _ = _payload()
+    dd_seed1 = [20.0, 79.9, 80.0, 100.0, 110.0]  # two under 80; 80 itself counts with the others
+    for entry in payload["entries"]:
+        if entry["planner"] == "decision_diffuser" and entry["seeds"] == [1]:
+            entry["episode_scores"] = dd_seed1
+        if entry["planner"] == "behaviour_cloning":
+            entry["episode_scores"] = [90.0, 95.0]
+    lines = report.breakdown(payload, 80).splitlines()
+    assert lines[0].split(" | ")[5] == "episodes under 80"
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    # only entries that kept their episodes, seed by seed, in the table's column order
+    assert [(r[1], r[2]) for r in rows] == [("0", "BC"), ("1", "DD N=20"), ("1", "BC")]
+    assert rows[1][3:] == ["78.0", "80.0", "2 / 5", f"{(80 + 100 + 110) / 3:.1f}"]
+    assert rows[0][3:] == ["92.5", "92.5", "0 / 2", "92.5"]
+    scores = tmp_path / "scores.json"
+    scores.write_text(json.dumps(payload))
+    doc = tmp_path / "results.md"
+    doc.write_text("a\n<!-- t:start -->\n<!-- t:end -->\nb\n<!-- t-episodes:start -->\nold\n<!-- t-episodes:end -->\n")
+    report.main(["--scores", str(scores), "--readme", str(doc), "--block", "t", "--breakdown", "80"])
+    body = doc.read_text()
+    assert "old" not in body and "| hopper-medium-expert | 1 | DD N=20 | 78.0 |" in body
+    assert body.index("| DD N=20 | CP N=1 |") < body.index("t-episodes:start")  # the score table stays in its own block
