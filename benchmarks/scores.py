@@ -478,7 +478,9 @@ def _finished(task: str, r: dict) -> dict:
     return {"planner": planner_of(r), **{k: r.get(k) for k in keys}, **episodes_of(task, r)}
 
 
-def _score(results: list[dict], seed: int) -> dict:
+def _score(results: list[dict], seed: int, task: str | None = None) -> dict:
+    """A curve or selection point from the first evaluation of ``results``; with ``task``, its episodes too
+    (:func:`episodes_of`: the results file keeps how a chunk's score splits once the run folder is gone)."""
     r = results[0]
     return {
         "normalized_score_mean": r["normalized_score_mean"],
@@ -486,6 +488,7 @@ def _score(results: list[dict], seed: int) -> dict:
         "episodes": r["episodes"],
         "eval_seed": seed,
         "guidance_scale": r["guidance_scale"],
+        **({} if task is None else episodes_of(task, r)),
     }
 
 
@@ -616,6 +619,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         lambda kept, k: _score(
             evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log, args.curve_seed),
             args.curve_seed,
+            task,
         ),
         args.curve_episodes,
         log,
@@ -666,6 +670,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
                 args.curve_guidance_scale,
             ),
             args.curve_seed,
+            task,
         ),
         args.student_curve_episodes,
         log,

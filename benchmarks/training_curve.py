@@ -7,6 +7,10 @@ error over episodes, the training denoising error where the point carries it, th
 the standard error of the difference, episodes independent), and what ``scores.py --until-plateau``'s rule says of
 the last two points. Writes the JSON (command, machine, versions) and a plot beside it (``.png``).
 
+``--split SCORE``: also each point's episodes split at SCORE (how many score under it, the others' mean and s.e.),
+read from the point's ``episode_scores`` or, for a ``curve.json``, from the evaluation beside it
+(``curve_step<k>/results.json``): a mean that stays flat can hide episodes that run better and fewer that run at all.
+
     python benchmarks/training_curve.py \\
         --curve "seed 0" benchmarks/results/scores_long_times.json 0 \\
         --curve "seed 1" runs/long_plateau/hopper-medium-expert/seed1/curve.json \\
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 
@@ -65,8 +70,41 @@ def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) 
     return entries[0]["score_vs_teacher_steps"], entries[0].get("teacher_batch_size", batch_size)
 
 
-def summarise(points: list[dict], batch_size: int) -> dict:
-    """Each point's share of the paper's samples, score and s.e., and its rise over the point before."""
+def episode_scores(point: dict, source: Path | None = None) -> list[float] | None:
+    """A curve point's normalised score per episode: its own ``episode_scores``, else the evaluation's beside the
+    ``curve.json`` ``source`` (``curve_step<k>/results.json``, when it holds the point's episode count); ``None``
+    where neither is there."""
+    if point.get("episode_scores"):
+        return [float(x) for x in point["episode_scores"]]
+    results = None if source is None else source.parent / f"curve_step{point['step']}" / "results.json"
+    if results is None or not results.is_file():
+        return None
+    from torchrl_cplan.data import normalized_score
+
+    payload = json.loads(results.read_text())
+    r = payload["results"][0]
+    if len(r["returns"]) != point.get("episodes"):
+        return None
+    return [float(x) for x in normalized_score(payload["task"], r["returns"], r.get("reference_scores"))]
+
+
+def split(scores: list[float], threshold: float) -> dict:
+    """How the episodes split at ``threshold``: the count under it, and the mean and s.e. of the others."""
+    others = [x for x in scores if x >= threshold]
+    se = statistics.stdev(others) / math.sqrt(len(others)) if len(others) > 1 else None
+    return {
+        "threshold": threshold,
+        "episodes": len(scores),
+        "under": len(scores) - len(others),
+        "others_mean": statistics.fmean(others) if others else None,
+        "others_se": se,
+        "median": statistics.median(scores),
+    }
+
+
+def summarise(points: list[dict], batch_size: int, threshold: float | None = None, source: Path | None = None) -> dict:
+    """Each point's share of the paper's samples, score and s.e., and its rise over the point before; with
+    ``threshold``, its episodes' :func:`split` where they are kept (:func:`episode_scores` of ``source``)."""
     scored = sorted((p for p in points if "normalized_score_mean" in p), key=lambda p: p["step"])
     if not scored:
         raise ValueError("the curve has no scored points (normalized_score_mean).")
@@ -87,6 +125,9 @@ def summarise(points: list[dict], batch_size: int) -> dict:
             row["denoising_mse"], row["denoising_mse_se"] = p["denoising_mse"], p["denoising_mse_se"]
         if k:
             row.update(chunk_rise(scored[k - 1], p))
+        episodes = None if threshold is None else episode_scores(p, source)
+        if episodes is not None:
+            row["split"] = split(episodes, threshold)
         rows.append(row)
     return {"batch_size": batch_size, "points": rows, "plateau": plateaued(scored)}
 
@@ -106,6 +147,13 @@ def main(argv=None) -> dict:
         metavar=("SCORE", "LABEL"),
         help="a reference score drawn across the plot (a target, behaviour cloning's score)",
     )
+    parser.add_argument(
+        "--split",
+        type=float,
+        default=None,
+        metavar="SCORE",
+        help="also each point's episodes under SCORE and the others' mean (where the curve keeps its episodes)",
+    )
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training_curve.json"))
     args = parser.parse_args(argv)
     lines = [(float(value), label) for value, label in args.line]
@@ -117,12 +165,12 @@ def main(argv=None) -> dict:
         seed = int(spec[2]) if len(spec) == 3 else None
         points, batch = read_curve(path, seed, args.task, args.batch_size)
         try:
-            curves[label] = {"source": str(path), "training_seed": seed, **summarise(points, batch)}
+            curve = summarise(points, batch, args.split, path if seed is None else None)
+            curves[label] = {"source": str(path), "training_seed": seed, **curve}
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from err
-    result = header(
-        "cpu", seeds=[], settings={"task": args.task, "paper_samples": PAPER_SAMPLES, "lines": lines}, curves=curves
-    )
+    settings = {"task": args.task, "paper_samples": PAPER_SAMPLES, "lines": lines, "split": args.split}
+    result = header("cpu", seeds=[], settings=settings, curves=curves)
     out = Path(args.out)
     write_json(out, result)
     plot(result, out.with_suffix(".png"))
@@ -135,6 +183,12 @@ def main(argv=None) -> dict:
                 line += f"  rise {r['rise']:+.1f} ± {r['rise_se']:.1f}"
             if "fit_fall" in r:
                 line += f"  fit fell {r['fit_fall']:+.4f} ± {r['fit_fall_se']:.4f}"
+            if "split" in r:
+                part = r["split"]
+                line += f"  {part['under']}/{part['episodes']} under {part['threshold']:g}"
+                if part["others_mean"] is not None:
+                    line += f", the others {part['others_mean']:.1f}"
+                    line += f" ± {part['others_se']:.1f}" if part["others_se"] is not None else ""
             print(line)
     return result
 
@@ -146,7 +200,9 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    threshold = result["settings"].get("split")
+    splits = threshold is not None and any("split" in r for c in result["curves"].values() for r in c["points"])
+    fig, axes = plt.subplots(1, 3 if splits else 2, figsize=(16.5 if splits else 11, 3.8))
     for k, (label, curve) in enumerate(result["curves"].items()):
         for ax, key in zip(axes, ("score", "denoising_mse")):
             rows = [r for r in curve["points"] if key in r]
@@ -154,6 +210,11 @@ def plot(result: dict, path: Path) -> None:
                 share = [100 * r["share_of_paper"] for r in rows]
                 value, se = [r[key] for r in rows], [r[f"{key}_se"] for r in rows]
                 ax.errorbar(share, value, yerr=se, marker="o", capsize=3, color=f"C{k}", label=label)
+        rows = [r for r in curve["points"] if "split" in r]
+        if splits and rows:
+            share = [100 * r["share_of_paper"] for r in rows]
+            over = [100 * (1 - r["split"]["under"] / r["split"]["episodes"]) for r in rows]
+            axes[2].plot(share, over, marker="o", color=f"C{k}", label=label)
     axes[0].set_ylabel("DD N = 20 normalised score (± s.e.)")
     task = result["settings"]["task"]
     axes[0].set_title("teacher score against training samples" + (f" ({task})" if task else ""))
@@ -161,6 +222,10 @@ def plot(result: dict, path: Path) -> None:
         axes[0].axhline(value, color="grey", ls=("--", ":", "-.")[k % 3], lw=1, label=label)
     axes[1].set_ylabel("training denoising MSE (± s.e.)")
     axes[1].set_title("training fit")
+    if splits:
+        axes[2].set_ylabel(f"episodes scoring {threshold:g} or more (%)")
+        axes[2].set_title(f"episodes at {threshold:g} or over")
+        axes[2].set_ylim(0, 100)
     for ax in axes:
         ax.set_xlabel("training samples, % of the paper's (2e5 x 512)")
         ax.legend(fontsize=7)

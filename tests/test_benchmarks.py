@@ -392,6 +392,9 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [4]
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
         assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2]
+        for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]:  # each chunk's episodes, for a split
+            assert len(c["episode_scores"]) == c["episodes"] and c["eval_seeds"] == [1000]
+            assert sum(c["episode_scores"]) / c["episodes"] == pytest.approx(c["normalized_score_mean"], abs=1e-3)
         assert e["settings"] == result["settings"]
     cp = [e for e in result["entries"] if e["planner"] == "consistency"]
     dd = [e for e in result["entries"] if e["planner"] == "decision_diffuser"]
@@ -1295,6 +1298,37 @@ def test_training_curve_shares_rises_and_plateau(tmp_path):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "1", "--out", str(out)])
     with pytest.raises(ValueError, match=r"scores.json: a curve.json holds a list"):
         _load("training_curve").main(["--curve", "c", str(tmp_path / "scores.json"), "--out", str(out)])
+
+
+def test_training_curve_splits_each_points_episodes(tmp_path):
+    """training_curve.py --split: each point's episodes under the score and the others' mean and s.e. (by hand), from
+    the point's own episode_scores or from the evaluation beside a curve.json (normalised with its references); a
+    point with neither, or a run without --split, carries no split."""
+    curve = [
+        {"step": 10, "normalized_score_mean": 35.0, "normalized_score_std": 1.0, "episodes": 4,
+         "episode_scores": [0.0, 5.0, 60.0, 75.0]},
+        {"step": 20, "normalized_score_mean": 25.0, "normalized_score_std": 1.0, "episodes": 2},
+        {"step": 30, "normalized_score_mean": 25.0, "normalized_score_std": 1.0, "episodes": 2},
+    ]  # fmt: skip
+    (tmp_path / "curve.json").write_text(json.dumps(curve))
+    (tmp_path / "curve_step20").mkdir()
+    returns = {"returns": [100.0, 300.0], "reference_scores": [100, 500]}
+    evaluation = {"task": "hopper-medium-expert", "results": [returns]}
+    (tmp_path / "curve_step20" / "results.json").write_text(json.dumps(evaluation))
+    out = tmp_path / "split.json"
+    main = _load("training_curve").main
+    a, b, c = main(["--curve", "a", str(tmp_path / "curve.json"), "--split", "10", "--out", str(out)])["curves"]["a"][
+        "points"
+    ]
+    assert a["split"] == {
+        "threshold": 10.0, "episodes": 4, "under": 2, "others_mean": 67.5, "others_se": pytest.approx(7.5),
+        "median": 32.5,
+    }  # fmt: skip
+    assert (b["split"]["under"], b["split"]["others_mean"], b["split"]["others_se"]) == (1, 50.0, None)  # 0 and 50
+    assert "split" not in c  # neither its episodes nor an evaluation beside it
+    assert json.loads(out.read_text())["settings"]["split"] == 10.0 and out.with_suffix(".png").stat().st_size > 0
+    plain = main(["--curve", "a", str(tmp_path / "curve.json"), "--out", str(out)])["curves"]["a"]["points"]
+    assert not any("split" in p for p in plain)
 
 
 def test_over_n_puts_the_figure_together_from_several_runs(tmp_path):
