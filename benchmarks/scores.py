@@ -589,7 +589,9 @@ def record_progress(out: Path, task: str, seed: int, **stages) -> None:
     ``in_progress[<task> seed <k>]``, so that a pipeline cut off mid-way has its finished stages in the file to commit;
     :func:`main` drops the record when the run's entries are written."""
     payload = load_json(out, None) or new_payload()
-    payload.setdefault("in_progress", {}).setdefault(run_name(task, seed), {}).update(stages)
+    now = header("cpu")  # the file's own header is the run that wrote it first, maybe on another machine
+    record = payload.setdefault("in_progress", {}).setdefault(run_name(task, seed), {})
+    record.update(stages, machine=now["machine"], date=now["date"])
     write_json(out, payload)
 
 
@@ -1147,6 +1149,7 @@ def main(argv=None):
         }
         for e in entries:  # each task's own command and settings: tasks may come from different invocations
             e["command"], e["settings"], e["versions"] = now["command"], settings, now["versions"]
+            e["machine"] = now["machine"]  # the file's header is its last writer's; an entry keeps its own
         payload["entries"].extend(entries)
         payload["settings"] = settings  # the latest invocation's; each entry keeps its own
         payload["seeds"] = sorted({s for e in payload["entries"] for s in e["seeds"]})

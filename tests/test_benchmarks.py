@@ -1106,15 +1106,15 @@ def test_scores_records_finished_stages_until_the_entries_land(tmp_path, monkeyp
     monkeypatch.setattr(scores, "plot_all", lambda *a: None)
     scores.main(["--tasks", "hopper-medium-expert", "--seeds", "3", "--out", str(out)])
     assert seen["entries"] == [kept]  # cut off here, the file holds the finished stages and the old entries
-    assert seen["in_progress"]["hopper-medium-expert seed 3"] == {
-        "score_vs_teacher_steps": curve,
-        "teacher_steps": 10,
-        "distill_steps": 4,
-    }
+    record = seen["in_progress"]["hopper-medium-expert seed 3"]
+    machine, _ = record.pop("machine"), record.pop("date")  # the machine that wrote the record, not the file's first
+    assert machine["cpu_count"] >= 1
+    assert record == {"score_vs_teacher_steps": curve, "teacher_steps": 10, "distill_steps": 4}
     result = json.loads(out.read_text())
     assert result["in_progress"] == {"hopper-medium seed 1": {"teacher_steps": 5}}
     runs = [(e["task"], e["seeds"]) for e in result["entries"]]
     assert runs == [("hopper-medium", [0]), ("hopper-medium-expert", [3])]
+    assert result["entries"][1]["machine"] == result["machine"]  # each new entry keeps the machine it ran on
 
 
 def test_behaviour_cloning_cache_is_kept_only_for_the_planners_evaluation_seed(tmp_path):
