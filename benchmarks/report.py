@@ -302,6 +302,21 @@ def figure(payload: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def split(scores: list[float], threshold: float) -> dict:
+    """How episodes split at ``threshold``: the count under it (the falls and stalls), the mean and s.e. of the others
+    (the pace of the episodes that ran), and the median."""
+    others = [x for x in scores if x >= threshold]
+    se = statistics.stdev(others) / math.sqrt(len(others)) if len(others) > 1 else None
+    return {
+        "threshold": threshold,
+        "episodes": len(scores),
+        "under": len(scores) - len(others),
+        "others_mean": statistics.fmean(others) if others else None,
+        "others_se": se,
+        "median": statistics.median(scores),
+    }
+
+
 def breakdown(payload: dict, threshold: float) -> str:
     """Where a mean comes from, as a markdown table: per task, training seed and planner (single-seed entries that
     kept their ``episode_scores``), the median episode, the episodes scoring under ``threshold`` (the falls and
@@ -316,12 +331,12 @@ def breakdown(payload: dict, threshold: float) -> str:
             for planner, steps, label in (COLUMNS[0], COLUMNS[2], COLUMNS[1], TEACHER_DENOISER, COLUMNS[3]):
                 for entry in cell([e for e in rows if e["seeds"] == [seed]], planner, steps):
                     scores = entry["episode_scores"]
-                    rest = [x for x in scores if x >= threshold]
-                    under = len(scores) - len(rest)
+                    part = split(scores, threshold)
+                    rest = part["others_mean"]
                     lines.append(
                         f"| {task} | {seed} | {label} | {statistics.mean(scores):.1f} | "
-                        f"{statistics.median(scores):.1f} | {under} / {len(scores)} | "
-                        f"{f'{statistics.mean(rest):.1f}' if rest else '-'} |"
+                        f"{part['median']:.1f} | {part['under']} / {len(scores)} | "
+                        f"{'-' if rest is None else f'{rest:.1f}'} |"
                     )
     return "\n".join(lines)
 

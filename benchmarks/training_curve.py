@@ -29,15 +29,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import header, write_json  # noqa: E402
-from report import PAPER_SAMPLES  # noqa: E402
-from scores import chunk_rise, plateaued, run_name, teacher_batch_size  # noqa: E402
+from report import PAPER_SAMPLES, split  # noqa: E402
+from scores import chunk_rise, episodes_of, plateaued, run_name, teacher_batch_size  # noqa: E402
 
 
 def read_curve(path: Path, seed: int | None, task: str | None, batch_size: int) -> tuple[list[dict], int]:
@@ -79,27 +78,11 @@ def episode_scores(point: dict, source: Path | None = None) -> list[float] | Non
     results = None if source is None else source.parent / f"curve_step{point['step']}" / "results.json"
     if results is None or not results.is_file():
         return None
-    from torchrl_cplan.data import normalized_score
-
     payload = json.loads(results.read_text())
     r = payload["results"][0]
     if len(r["returns"]) != point.get("episodes"):
         return None
-    return [float(x) for x in normalized_score(payload["task"], r["returns"], r.get("reference_scores"))]
-
-
-def split(scores: list[float], threshold: float) -> dict:
-    """How the episodes split at ``threshold``: the count under it, and the mean and s.e. of the others."""
-    others = [x for x in scores if x >= threshold]
-    se = statistics.stdev(others) / math.sqrt(len(others)) if len(others) > 1 else None
-    return {
-        "threshold": threshold,
-        "episodes": len(scores),
-        "under": len(scores) - len(others),
-        "others_mean": statistics.fmean(others) if others else None,
-        "others_se": se,
-        "median": statistics.median(scores),
-    }
+    return episodes_of(payload["task"], r)["episode_scores"]
 
 
 def summarise(points: list[dict], batch_size: int, threshold: float | None = None, source: Path | None = None) -> dict:

@@ -1312,7 +1312,7 @@ def test_training_curve_splits_each_points_episodes(tmp_path):
     ]  # fmt: skip
     (tmp_path / "curve.json").write_text(json.dumps(curve))
     (tmp_path / "curve_step20").mkdir()
-    returns = {"returns": [100.0, 300.0], "reference_scores": [100, 500]}
+    returns = {"returns": [100.0, 300.0], "reference_scores": [100, 500], "seeds": [1000]}
     evaluation = {"task": "hopper-medium-expert", "results": [returns]}
     (tmp_path / "curve_step20" / "results.json").write_text(json.dumps(evaluation))
     out = tmp_path / "split.json"
