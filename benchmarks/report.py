@@ -219,11 +219,15 @@ def table(payload: dict) -> str:
                 gaps.append(f"{gap:+.1f} ± {gap_standard_error(rows, cp):.1f}")
             else:
                 gaps.append(f"{means[cp] - means[other]:+.1f}")
-        w = " / ".join(
+        w = [
             ",".join(f"{g:g}" for g in sorted({e["guidance_scale"] for e in cell(rows, p, n) if "guidance_scale" in e}))
             or "–"
             for p, n in (("decision_diffuser", 20), ("consistency", 2))
-        )
+        ]
+        starts = sorted({e["sigma_max"] for e in cell(rows, "decision_diffuser", 20) if e.get("sigma_max")})
+        if starts:  # Decision Diffuser from a level under T (benchmarks/scores.py --dd-sigma-max)
+            w[0] += " (from " + "; ".join(f"{s:g}" for s in starts) + ")"
+        w = " / ".join(w)
         picked = sorted({tuple(e["times"]) for e in cell(rows, "consistency", 2) if e.get("times")})
         if picked:  # explicit consistency times (benchmarks/scores.py --cp-times): the default is 80, 2.24
             w += " (t = " + "; ".join(", ".join(f"{t:g}" for t in times) for times in picked) + ")"

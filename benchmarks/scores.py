@@ -12,7 +12,8 @@ For each task and training seed, in ``--work-dir/<task>/seed<k>/`` (every stage 
 3. the student distilled from the best teacher checkpoint (distance ``--distill-distance``, pseudo-Huber by
    default), in chunks of ``--distill-eval-every`` up to ``--distill-steps``, each chunk scored the same way with
    the consistency planner at N = 2 on ``--student-curve-episodes`` episodes;
-4. each planner's guidance scale (and the consistency times, ``--cp-times``) picked on ``--curve-seed``: DD N = 20,
+4. each planner's guidance scale (and its start: the consistency times, ``--cp-times``, and Decision Diffuser's
+   first noise level, ``--dd-sigma-max``) picked on ``--curve-seed``: DD N = 20,
    CP N = 2, CP N = 1 on its own (from each schedule's first time), the teacher's guided denoiser scored at CP
    N = 2's pick (``--teacher-denoiser``); whichever of CP N = 1 and 2 scored higher there is the pick at two calls
    or fewer (``calls_pick``). Then the evaluation on seed 0 (not the seed that picked the checkpoints): Decision
@@ -118,19 +119,26 @@ def evaluate(
     guidance_scale: float | None = None,
     times: list[float] | None = None,
     overrides: tuple[str, ...] = (),
+    sigma_max: float | None = None,
 ) -> list[dict]:
     """Both planners over ``cp_steps`` / ``dd_steps`` (either may be empty) with ``examples/evaluate.py``, at the
     guidance scale ``guidance_scale`` (``None``: the planner config's), in ``out_dir`` (``out_dir_w<w>`` for a w other
     than 1, see :func:`guidance_dir`), cached (a cached file with another episode count is evaluated again).
     ``times``: the consistency planner's explicit times (one CP point, ``cp_steps == [len(times)]``), in
-    ``out_dir..._t<times>``. ``overrides``: further hydra overrides of ``evaluate.py`` (``out_dir`` must tell them
-    apart: the cache does not)."""
+    ``out_dir..._t<times>``. ``sigma_max``: Decision Diffuser's first noise level (``None``: the teacher's T), in
+    ``out_dir..._from<sigma_max>``. ``overrides``: further hydra overrides of ``evaluate.py`` (``out_dir`` must tell
+    them apart: the cache does not)."""
     if guidance_scale is not None:
         out_dir = guidance_dir(out_dir, guidance_scale)
     if times is not None:
         if list(cp_steps) != [len(times)] or dd_steps:
             raise ValueError(f"explicit times {times} are for one CP point with N = {len(times)}, not {cp_steps}")
         out_dir = out_dir.with_name(f"{out_dir.name}_t{'-'.join(f'{t:g}' for t in times)}")
+    if sigma_max is not None:
+        if cp_steps:
+            raise ValueError(f"sigma_max {sigma_max} starts Decision Diffuser only, not CP N = {cp_steps}")
+        out_dir = out_dir.with_name(f"{out_dir.name}_from{sigma_max:g}")
+        overrides = (*overrides, f"planner.sigma_max={sigma_max:g}")
     out = out_dir / "results.json"
     payload = load_json(out, {})
     cached = payload.get("results")
@@ -195,26 +203,28 @@ def select_guidance(
     scales: list[float],
     args,
     log: Path,
-    schedules: list[list[float] | None] = (None,),
+    schedules: list = (None,),
     num_steps: int = 2,
 ):
-    """The guidance scale of ``method`` ("cp": N = ``num_steps``, "dd": N = 20) and, for "cp", the consistency times
-    among ``schedules`` (``None``: the default times; each of ``num_steps`` times) that score best together on the
-    curve seed over ``args.cp_guidance_episodes`` / ``args.guidance_episodes`` episodes, and every pair's score:
-    ``(w, times, points)``. One scale and one schedule are returned as they are, unscored."""
-    schedules = list(schedules) if method == "cp" else [None]
+    """The guidance scale of ``method`` ("cp": N = ``num_steps``, "dd": N = 20) and its schedule among ``schedules``
+    (for "cp" the consistency times, each of ``num_steps`` times; for "dd" the first noise level ``sigma_max``;
+    ``None``: the default, T) that score best together on the curve seed over ``args.cp_guidance_episodes`` /
+    ``args.guidance_episodes`` episodes, and every pair's score: ``(w, schedule, points)``. One scale and one
+    schedule are returned as they are, unscored."""
+    schedules = list(schedules)
     if len(scales) == 1 and len(schedules) == 1:
         return float(scales[0]), schedules[0], []
     n = num_steps if method == "cp" else 20
     steps = ([n], []) if method == "cp" else ([], [n])
     episodes = args.cp_guidance_episodes if method == "cp" else args.guidance_episodes
     points = []
-    for times in schedules:
+    for schedule in schedules:
+        start = {"times": schedule} if method == "cp" else {"sigma_max": schedule}
         for w in scales:
-            results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w, times)
-            points.append(selection_point(results, args.curve_seed, w, times, n))
+            results = evaluate(checkpoint, prefix, args, *steps, episodes, log, args.curve_seed, w, **start)
+            points.append(selection_point(results, args.curve_seed, w, n=n, **start))
     best = max(points, key=lambda p: p["normalized_score_mean"])
-    return best["guidance_scale"], best["times"], points
+    return best["guidance_scale"], best["times"] if method == "cp" else best.get("sigma_max"), points
 
 
 def single_call_starts(schedules: list[list[float] | None]) -> list[list[float] | None]:
@@ -492,9 +502,13 @@ def _score(results: list[dict], seed: int, task: str | None = None) -> dict:
     }
 
 
-def selection_point(results: list[dict], seed: int, w: float, times: list[float] | None, steps: int) -> dict:
-    """One point of a selection on the curve seed: its w, times and N beside its score (:func:`_score`)."""
-    return {"guidance_scale": float(w), "times": times, "steps": steps, **_score(results, seed)}
+def selection_point(
+    results: list[dict], seed: int, w: float, times: list[float] | None = None, n: int = 2, sigma_max=None
+) -> dict:
+    """One point of a selection on the curve seed: its w, times (or DD's first level ``sigma_max`` where one was
+    picked) and N beside its score (:func:`_score`)."""
+    start = {} if sigma_max is None else {"sigma_max": float(sigma_max)}
+    return {"guidance_scale": float(w), "times": times, **start, "steps": n, **_score(results, seed)}
 
 
 def behaviour_cloning(
@@ -686,8 +700,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
 
     # 4. each planner's guidance scale picked on the curve seed, then both planners on the evaluation seed (every N
     # of Figure 2 on --figure-task), 5. behaviour cloning
-    w_dd, _, dd_selection = select_guidance(
-        best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log
+    w_dd, start_dd, dd_selection = select_guidance(
+        best_ckpt, work / f"guidance_dd_step{best['step']}", "dd", args.dd_guidance_scales, args, log, args.dd_sigma_max
     )
     k = best_student["step"]
     schedules = [None, *args.cp_times] if args.cp_default_times else args.cp_times
@@ -725,13 +739,14 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         )
         selection["teacher_denoiser"] = [selection_point(denoiser, args.curve_seed, w_cp, times, 2)]
     record_progress(out, task, seed, guidance_selection=selection)
-    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, ())]
+    finals = [(best_ckpt, work / f"eval_dd_step{best['step']}", [], dd_steps, w_dd, None, (), start_dd)]
     for name, cps, w, t, extra in student_evaluations(k, cp_steps, w_cp, times, (w_one, start) if single else None):
-        finals.append((student_ckpt, root / name, cps, [], w, t, extra))
+        finals.append((student_ckpt, root / name, cps, [], w, t, extra, None))
     results = []
-    for checkpoint, out_dir, cps, dds, w, t, extra in finals:
+    for checkpoint, out_dir, cps, dds, w, t, extra, s in finals:
         results += evaluate(
-            checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t, overrides=extra
+            checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t, overrides=extra,
+            sigma_max=s,
         )
         record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
@@ -1014,6 +1029,14 @@ def main(argv=None):
         help="the same for Decision Diffuser (N = 20)",
     )
     parser.add_argument(
+        "--dd-sigma-max",
+        nargs="+",
+        default=["T"],
+        metavar="SIGMA",
+        help="candidate first noise levels for Decision Diffuser N = 20 (planner.sigma_max; T: the teacher's own), "
+        "picked with its guidance scale on --curve-seed, e.g. T 2.5 (docs/results.md: where the planners start)",
+    )
+    parser.add_argument(
         "--curve-guidance-scale",
         type=float,
         default=1.0,
@@ -1072,6 +1095,12 @@ def main(argv=None):
         args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
     except ValueError:
         parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+    try:
+        args.dd_sigma_max = [None if s == "T" else float(s) for s in args.dd_sigma_max]
+    except ValueError:
+        parser.error(f"--dd-sigma-max takes noise levels or T (the teacher's), found {args.dd_sigma_max}")
+    if any(s is not None and not s > 0 for s in args.dd_sigma_max):
+        parser.error(f"--dd-sigma-max: each level must be positive, found {args.dd_sigma_max}")
     if not args.cp_default_times and not args.cp_times:
         parser.error("--no-cp-default-times needs at least one --cp-times schedule")
     for times in args.cp_times:
@@ -1136,6 +1165,7 @@ def main(argv=None):
                 "cp_guidance_scales",
                 "curve_guidance_scale",
                 "dd_guidance_scales",
+                "dd_sigma_max",
                 "guidance_episodes",
                 "cp_guidance_episodes",
                 "cp_times",

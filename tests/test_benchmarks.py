@@ -189,6 +189,10 @@ def test_report_names_explicit_consistency_times():
         if e["planner"] == "consistency" and e["steps"] == 2:
             e["times"] = [5.0, 0.63]
     assert "| 3 / 3 (t = 5, 0.63) |" in row()
+    for e in payload["entries"]:  # Decision Diffuser from a level under T (scores.py --dd-sigma-max)
+        if e["planner"] == "decision_diffuser" and e["steps"] == 20:
+            e["sigma_max"] = 2.5
+    assert "| 3 (from 2.5) / 3 (t = 5, 0.63) |" in row()
 
 
 def test_report_adds_the_teacher_denoiser_column_only_where_measured():
@@ -1153,6 +1157,62 @@ def test_scores_eval_args_reach_every_evaluation_and_its_cache(tmp_path, monkeyp
     cached("python examples/evaluate.py checkpoint=x planner.return_condition=reduce")
     scores.evaluate(tmp_path / "c.pt", out_dir, args, [], [20], 5, tmp_path / "log")
     assert len(calls) == 1  # the same override: the cache holds
+
+
+def test_scores_picks_decision_diffusers_start_with_its_guidance_scale(tmp_path, monkeypatch):
+    """--dd-sigma-max: every (start, w) pair is evaluated in its own folder with planner.sigma_max (T: none), and the
+    best pair on the curve seed is returned with every point; a start on CP is refused."""
+    import argparse
+
+    scores = _load("scores")
+    calls = []
+
+    def fake_run(cmd, log):
+        run_dir = Path(next(c for c in cmd if c.startswith("run_dir="))[len("run_dir=") :])
+        w = float(next(c for c in cmd if c.startswith("planner.guidance_scale="))[len("planner.guidance_scale=") :])
+        start = next((c for c in cmd if c.startswith("planner.sigma_max=")), None)
+        calls.append((run_dir.name, start))
+        score = {None: 10.0, "planner.sigma_max=2.5": 50.0}[start] + w  # the low start wins, then the higher w
+        row = {"method": "dd", "num_steps": 20, "episodes": 4, "guidance_scale": w}
+        row.update(normalized_score_mean=score, normalized_score_std=1.0)
+        run_dir.mkdir(parents=True)
+        (run_dir / "results.json").write_text(json.dumps({"command": " ".join(cmd), "results": [row]}))
+
+    monkeypatch.setattr(scores, "run", fake_run)
+    args = argparse.Namespace(eval_args=[], eval_envs=4, max_episode_steps=None, threads=1, curve_seed=1000)
+    args.guidance_episodes, args.cp_guidance_episodes = 4, 4
+    w, start, points = scores.select_guidance(
+        tmp_path / "c.pt", tmp_path / "guidance_dd", "dd", [1.0, 3.0], args, tmp_path / "log", [None, 2.5]
+    )
+    assert (w, start) == (3.0, 2.5)
+    assert calls == [
+        ("guidance_dd", None),
+        ("guidance_dd_w3", None),
+        ("guidance_dd_from2.5", "planner.sigma_max=2.5"),
+        ("guidance_dd_w3_from2.5", "planner.sigma_max=2.5"),
+    ]
+    assert [(p["guidance_scale"], p.get("sigma_max"), p["normalized_score_mean"]) for p in points] == [
+        (1.0, None, 11.0),
+        (3.0, None, 13.0),
+        (1.0, 2.5, 51.0),
+        (3.0, 2.5, 53.0),
+    ]
+    again = scores.select_guidance(  # cached: nothing evaluated twice
+        tmp_path / "c.pt", tmp_path / "guidance_dd", "dd", [1.0, 3.0], args, tmp_path / "log", [None, 2.5]
+    )
+    assert again[:2] == (3.0, 2.5) and len(calls) == 4
+    with pytest.raises(ValueError, match="starts Decision Diffuser only"):
+        scores.evaluate(tmp_path / "c.pt", tmp_path / "cp", args, [2], [], 4, tmp_path / "log", sigma_max=2.5)
+
+
+def test_scores_dd_sigma_max_takes_levels_or_the_teachers(capsys):
+    scores = _load("scores")
+    with pytest.raises(SystemExit):
+        scores.main(["--tasks", "pointmaze-umaze", "--dd-sigma-max", "T", "high", "--replot"])
+    assert "--dd-sigma-max takes noise levels or T" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        scores.main(["--tasks", "pointmaze-umaze", "--dd-sigma-max", "0", "--replot"])
+    assert "each level must be positive" in capsys.readouterr().err
 
 
 def test_denoising_error_against_closed_forms():
