@@ -744,10 +744,8 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         finals.append((student_ckpt, root / name, cps, [], w, t, extra, None))
     results = []
     for checkpoint, out_dir, cps, dds, w, t, extra, s in finals:
-        results += evaluate(
-            checkpoint, out_dir, args, cps, dds, args.episodes, log, guidance_scale=w, times=t, overrides=extra,
-            sigma_max=s,
-        )
+        kwargs = {"guidance_scale": w, "times": t, "overrides": extra, "sigma_max": s}
+        results += evaluate(checkpoint, out_dir, args, cps, dds, args.episodes, log, **kwargs)
         record_progress(out, task, seed, evaluations=[_finished(task, r) for r in results])
     if args.teacher_denoiser:  # the teacher's guided denoiser in the student's place, at the student's w and times
         results += evaluate(
