@@ -77,6 +77,8 @@ def train(cfg: DictConfig) -> str:
         weighting=loss_cfg.weighting,
         goal_conditioned=goal_conditioned,
         next_state_weight=loss_cfg.get("next_state_weight", 1.0),
+        zero_start_sigma=loss_cfg.get("zero_start_sigma"),
+        zero_start_share=loss_cfg.get("zero_start_share", 0.0),
         inference_dtype=torch.bfloat16 if cfg.train.get("inference_amp") else None,
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward

@@ -226,6 +226,44 @@ class TestGuidedConsistencyDistillationLoss:
             expected = value + (1 - 0.9) * (source.get(key) - value)
             torch.testing.assert_close(after.get(key), expected, rtol=1e-6, atol=1e-7)
 
+    def test_zero_start_inputs_follow_the_path_from_zero_below_its_sigma(self):
+        """zero_start_sigma s: a chosen window at t <= s is (1 - t / s) x0 + u t z (zero at s, the window at 0,
+        between the path and the shell by u ~ U[0, 1]); above s, or unchosen, Algorithm 1's x0 + t z."""
+        teacher, student = teacher_and_student()
+        x0 = torch.randn(400, C + H, D)
+        t = torch.cat([torch.full((300,), 1.5), torch.full((100,), 4.0)])
+        plain = GuidedConsistencyDistillationLoss(student, teacher, history_length=C, num_scales=10)
+        zero = GuidedConsistencyDistillationLoss(
+            student, teacher, history_length=C, num_scales=10, zero_start_sigma=2.0, zero_start_share=1.0
+        )
+        torch.manual_seed(3)
+        shell = plain._inputs(x0, t)
+        torch.manual_seed(3)
+        moved = zero._inputs(x0, t)
+        torch.manual_seed(3)
+        z, u = torch.randn_like(x0), torch.rand(400)
+        torch.testing.assert_close(shell, x0 + t[:, None, None] * z)
+        expected = (1 - 1.5 / 2.0) * x0[:300] + (u[:300] * 1.5)[:, None, None] * z[:300]
+        torch.testing.assert_close(moved[:300], expected)
+        torch.testing.assert_close(moved[300:], shell[300:])  # above s: the shell
+        torch.manual_seed(5)
+        at_s = zero._inputs(x0[:50], torch.full((50,), 2.0))  # at s itself: u s z, no x0 left
+        torch.manual_seed(5)
+        z, u = torch.randn_like(x0[:50]), torch.rand(50)
+        torch.testing.assert_close(at_s, (2.0 * u)[:, None, None] * z)
+        half = GuidedConsistencyDistillationLoss(
+            student, teacher, history_length=C, num_scales=10, zero_start_sigma=2.0, zero_start_share=0.5
+        )
+        torch.manual_seed(4)
+        mixed = half._inputs(x0[:300], t[:300])
+        torch.manual_seed(4)
+        z = torch.randn_like(x0[:300])
+        on_shell = torch.isclose(mixed, x0[:300] + 1.5 * z).all(dim=(-2, -1)).float().mean().item()
+        assert 0.35 < on_shell < 0.65  # about half of the windows kept on the shell
+        for bad in ({"zero_start_sigma": 0.0}, {"zero_start_sigma": 1.0, "zero_start_share": 1.5}):
+            with pytest.raises(ValueError, match="zero_start"):
+                GuidedConsistencyDistillationLoss(student, teacher, history_length=C, **bad)
+
     def test_history_inpainted_in_every_network_call(self):
         teacher, student = teacher_and_student()
         seen = []

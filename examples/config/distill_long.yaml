@@ -34,6 +34,8 @@ loss:                     # Algorithm 1
   target_ema: 0.95                # mu of the target network theta^- (SoftUpdate eps)
   goal_conditioned: null          # null: as the teacher was trained
   next_state_weight: 1.0          # weight of the next-state row C+1 in the row mean (1: the paper's; authors' code: 10)
+  zero_start_sigma: null          # a temperature-0 plan's first time s: a share of inputs on its path (null: off)
+  zero_start_share: 0.0           # that share of the windows with t_{n+1} <= s
 
 optim:
   name: adam

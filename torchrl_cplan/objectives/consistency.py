@@ -47,6 +47,13 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         goal_conditioned: the last row is known too (see :class:`~torchrl_cplan.objectives.EDMLoss`).
         next_state_weight: the weight of the next-state row ``C + 1`` (the one the inverse dynamics reads) in the
             row mean of the distance; 1 (the default, the paper's) is the plain mean, the authors' code uses 10.
+        zero_start_sigma: ``s``, the first time of a deterministic plan (the planner at ``temperature=0`` starts
+            from the zero latent there), or ``None`` (the default, Algorithm 1 as written). Where it is set, a share
+            ``zero_start_share`` of the windows whose ``t_{n+1} <= s`` is drawn where such a plan travels instead of
+            on Algorithm 1's noisy shell: ``x_{t_{n+1}} = (1 - t_{n+1} / s) x0 + u t_{n+1} z``, ``u ~ U[0, 1]``, the
+            straight path from zero at ``s`` to the window (the teacher's ODE path when its denoiser is constant),
+            widened towards the shell. The teacher step and the target are taken from there as from any input.
+        zero_start_share: that share, in ``[0, 1]``.
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
         inference_dtype: run the no-grad half of the step (the teacher's ODE step and the target network) under
             ``torch.autocast`` in this dtype (e.g. ``torch.bfloat16``), their outputs cast back to the data's
@@ -85,6 +92,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         weighting: str = "uniform",
         goal_conditioned: bool = False,
         next_state_weight: float = 1.0,
+        zero_start_sigma: float | None = None,
+        zero_start_share: float = 0.0,
         reduction: str = "mean",
         inference_dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
@@ -102,6 +111,10 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             raise ValueError(
                 f"Need guidance_scale_min <= guidance_scale_max, found {guidance_scale_min}, {guidance_scale_max}."
             )
+        if zero_start_sigma is not None and not zero_start_sigma > 0:
+            raise ValueError(f"zero_start_sigma must be positive or None, found {zero_start_sigma}.")
+        if not 0.0 <= zero_start_share <= 1.0:
+            raise ValueError(f"zero_start_share must be in [0, 1], found {zero_start_share}.")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', found {reduction!r}.")
         if student.obs_dim != teacher.obs_dim:
@@ -113,6 +126,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         self.weighting = weighting
         self.goal_conditioned = bool(goal_conditioned)
         self.reduction = reduction
+        self.zero_start_sigma = None if zero_start_sigma is None else float(zero_start_sigma)
+        self.zero_start_share = float(zero_start_share)
         if inference_dtype is not None and not isinstance(inference_dtype, torch.dtype):
             raise TypeError(f"inference_dtype must be a torch.dtype or None, found {inference_dtype!r}.")
         self.inference_dtype = inference_dtype
@@ -143,6 +158,19 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         )
         return self._known(x_next, x0)
 
+    def _inputs(self, x0: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``x_{t}`` for windows ``x0 [*B, L, D]`` at times ``t [*B]``: ``x0 + t z`` (Algorithm 1, line 5), and for a
+        share of the windows with ``t <= zero_start_sigma`` the zero-start path ``(1 - t / s) x0 + u t z``."""
+        z = torch.randn_like(x0)
+        x = x0 + append_dims(t, x0.ndim) * z
+        if self.zero_start_sigma is None or self.zero_start_share == 0.0:
+            return x
+        s = self.zero_start_sigma
+        u = torch.rand(t.shape, device=t.device, dtype=t.dtype)
+        path = append_dims(1 - t / s, x0.ndim) * x0 + append_dims(u * t, x0.ndim) * z
+        chosen = (torch.rand(t.shape, device=t.device) < self.zero_start_share) & (t <= s)
+        return torch.where(append_dims(chosen, x0.ndim), path, x)
+
     def _known(self, x, x0):
         return write_known(x, x0, self.history_length, self.goal_conditioned)
 
@@ -155,8 +183,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         w = torch.empty(batch_shape, device=device, dtype=dtype).uniform_(
             self.guidance_scale_min, self.guidance_scale_max
         )
-        # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I), history written in.
-        x_next = self._known(x0 + append_dims(t_next, x0.ndim) * torch.randn_like(x0), x0)
+        # Line 5: x_{t_{n+1}} ~ N(x0, t_{n+1}^2 I) (or on a deterministic plan's path), history written in.
+        x_next = self._known(self._inputs(x0, t_next), x0)
         # (no context of its own without inference_dtype: autocast(enabled=False) would switch off a caller's autocast)
         inference = (
             contextlib.nullcontext()
