@@ -138,7 +138,7 @@ def evaluate(
         if cp_steps:
             raise ValueError(f"sigma_max {sigma_max} starts Decision Diffuser only, not CP N = {cp_steps}")
         out_dir = out_dir.with_name(f"{out_dir.name}_from{sigma_max:g}")
-        overrides = (*overrides, f"planner.sigma_max={sigma_max:g}")
+        overrides = (*overrides, "planner=dd", f"planner.sigma_max={sigma_max:g}")  # with eval.compare: DD's own
     out = out_dir / "results.json"
     payload = load_json(out, {})
     cached = payload.get("results")

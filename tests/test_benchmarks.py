@@ -1171,6 +1171,7 @@ def test_scores_picks_decision_diffusers_start_with_its_guidance_scale(tmp_path,
         run_dir = Path(next(c for c in cmd if c.startswith("run_dir="))[len("run_dir=") :])
         w = float(next(c for c in cmd if c.startswith("planner.guidance_scale="))[len("planner.guidance_scale=") :])
         start = next((c for c in cmd if c.startswith("planner.sigma_max=")), None)
+        assert ("planner=dd" in cmd) == (start is not None)  # evaluate.py's compare mode starts DD's own config only
         calls.append((run_dir.name, start))
         score = {None: 10.0, "planner.sigma_max=2.5": 50.0}[start] + w  # the low start wins, then the higher w
         row = {"method": "dd", "num_steps": 20, "episodes": 4, "guidance_scale": w}
