@@ -198,6 +198,8 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
             "replay_buffer.batch_size=8",
             "loss.num_scales=8",
             "train.inference_amp=true",
+            "loss.zero_start_sigma=2.5",  # and a share of the inputs on a deterministic plan's path
+            "loss.zero_start_share=1.0",
         ],
     )
     assert "float32 (the teacher step and target in bf16 autocast)" in proc.stdout + proc.stderr
@@ -209,6 +211,7 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
         ckpt = load_checkpoint(tmp_path / run / "checkpoint.pt")
         train = ckpt["config"]["train"]
         assert train["amp"] is (run != "i") and train.get("inference_amp", False) is (run == "i")
+        assert ckpt["config"].get("loss", {}).get("zero_start_share", 0.0) == (1.0 if run == "i" else 0.0)
         assert all(v.dtype == torch.float32 for v in ckpt[key].values() if v.is_floating_point())
         rows = (tmp_path / run / "logs" / stage / "scalars" / "train" / f"{loss}.csv").read_text().split()
         values = [float(r.split(",")[-1]) for r in rows]
