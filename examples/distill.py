@@ -79,6 +79,9 @@ def train(cfg: DictConfig) -> str:
         next_state_weight=loss_cfg.get("next_state_weight", 1.0),
         zero_start_sigma=loss_cfg.get("zero_start_sigma"),
         zero_start_share=loss_cfg.get("zero_start_share", 0.0),
+        zero_start_ode_steps=loss_cfg.get("zero_start_ode_steps", 0),
+        zero_start_ode_share=loss_cfg.get("zero_start_ode_share", 0.25),
+        zero_start_ode_weight=loss_cfg.get("zero_start_ode_weight", 1.0),
         inference_dtype=torch.bfloat16 if cfg.train.get("inference_amp") else None,
     )
     target_updater = SoftUpdate(loss_module, eps=loss_cfg.target_ema)  # before the first forward
@@ -129,7 +132,8 @@ def train(cfg: DictConfig) -> str:
     def update() -> dict:
         with autocast(ctx.device, cfg.train.amp):
             out = loss_fn(windows.sample())
-        grad_norm = optimizer_step(out["loss_consistency"], optimizer, scheduler, cfg.optim.grad_clip)
+        loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+        grad_norm = optimizer_step(loss, optimizer, scheduler, cfg.optim.grad_clip)
         target_updater.step()
         ema.update(student)
         return {

@@ -200,6 +200,7 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
             "train.inference_amp=true",
             "loss.zero_start_sigma=2.5",  # and a share of the inputs on a deterministic plan's path
             "loss.zero_start_share=1.0",
+            "loss.zero_start_ode_steps=2",  # and the start pulled to the teacher's plan from there
         ],
     )
     assert "float32 (the teacher step and target in bf16 autocast)" in proc.stdout + proc.stderr
@@ -212,6 +213,9 @@ def test_mixed_precision_both_stages(datasets, teacher_checkpoint, tmp_path):
         train = ckpt["config"]["train"]
         assert train["amp"] is (run != "i") and train.get("inference_amp", False) is (run == "i")
         assert ckpt["config"].get("loss", {}).get("zero_start_share", 0.0) == (1.0 if run == "i" else 0.0)
+        if run == "i":  # the direct term is logged beside the consistency loss
+            rows = (tmp_path / run / "logs" / stage / "scalars" / "train" / "loss_zero_start.csv").read_text().split()
+            assert len(rows) == 2 and all(math.isfinite(float(r.split(",")[-1])) for r in rows)
         assert all(v.dtype == torch.float32 for v in ckpt[key].values() if v.is_floating_point())
         rows = (tmp_path / run / "logs" / stage / "scalars" / "train" / f"{loss}.csv").read_text().split()
         values = [float(r.split(",")[-1]) for r in rows]

@@ -264,6 +264,59 @@ class TestGuidedConsistencyDistillationLoss:
             with pytest.raises(ValueError, match="zero_start"):
                 GuidedConsistencyDistillationLoss(student, teacher, history_length=C, **bad)
 
+    def test_zero_start_ode_term_pulls_the_start_to_the_teachers_plan(self):
+        """zero_start_ode_steps K: with a constant denoiser c the ODE from zero at s is the line (1 - t/s) c, which
+        Heun follows exactly, so the plan is c on the planned rows; the term is the student's distance to it at
+        (zero latent, s) on the first share of the batch, K Heun levels = 2K - 1 teacher calls on those windows."""
+
+        class ConstantTeacher(EDMPrecond):
+            def forward(self, x, sigma, return_to_go=None, drop_mask=None):
+                calls.append(x.shape[0])
+                return self.c.expand_as(x) + 0 * self.dummy
+
+        calls, student_inputs = [], []
+        teacher = ConstantTeacher(TemporalUnet(obs_dim=D, dim=8, dim_mults=(1, 2)))
+        teacher.c, teacher.dummy = torch.randn(C + H, D), nn.Parameter(torch.zeros(()))
+        student = ConsistencyPrecond.from_teacher(EDMPrecond(TemporalUnet(obs_dim=D, dim=8, dim_mults=(1, 2))))
+        student.model.register_forward_pre_hook(lambda m, args: student_inputs.append(args[0].detach().clone()))
+        td, out = windows(8), {}
+        for weight in (1.0, 3.0):
+            loss = GuidedConsistencyDistillationLoss(
+                student,
+                teacher,
+                history_length=C,
+                num_scales=10,
+                zero_start_sigma=2.0,
+                zero_start_ode_steps=4,
+                zero_start_ode_share=0.25,
+                zero_start_ode_weight=weight,
+                reduction="none",
+            )
+            calls.clear()
+            out[weight] = loss(td)
+        assert set(out[1.0].keys()) >= {"loss_consistency", "loss_zero_start", "zero_start_rmse"}
+        assert calls == [4] * 7 + [16, 16]  # 2K - 1 guided calls on the 2 start windows, then the Heun step
+        start = student_inputs[-1]  # the start's student call, after the batch's
+        assert start.shape == (2, C + H, D) and bool((start[:, C + 1 :] == 0).all())
+        with loss.student_network_params.to_module(loss.student_network):
+            x = td["observation"][:2].clone()
+            x[:, C + 1 :] = 0
+            pred = loss.student_network(
+                x, torch.full((2,), 2.0), return_to_go=td["return_to_go"][:2], guidance_scale=torch.zeros(2)
+            )
+        expected = ((pred - teacher.c)[:, C + 1 :] ** 2).mean(dim=(-2, -1))
+        assert out[1.0]["loss_zero_start"].shape == (2,)
+        # (the student ignores w only at init: from_teacher starts its w-embedding at zero)
+        torch.testing.assert_close(out[1.0]["loss_zero_start"], expected, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(out[3.0]["loss_zero_start"], 3 * expected, rtol=1e-4, atol=1e-6)
+        out[1.0]["loss_zero_start"].sum().backward()
+        assert all(p.grad is not None for p in loss.parameters())
+        with pytest.raises(ValueError, match="zero_start_sigma"):
+            GuidedConsistencyDistillationLoss(student, teacher, history_length=C, zero_start_ode_steps=2)
+        for bad in ({"zero_start_ode_steps": -1}, {"zero_start_ode_share": 0.0}, {"zero_start_ode_weight": -1.0}):
+            with pytest.raises(ValueError, match="zero_start_ode"):
+                GuidedConsistencyDistillationLoss(student, teacher, history_length=C, zero_start_sigma=1.0, **bad)
+
     def test_history_inpainted_in_every_network_call(self):
         teacher, student = teacher_and_student()
         seen = []

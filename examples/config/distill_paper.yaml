@@ -34,6 +34,9 @@ loss:                     # Algorithm 1
   next_state_weight: 1.0          # weight of the next-state row C+1 in the row mean (1: the paper's; authors' code: 10)
   zero_start_sigma: null          # a temperature-0 plan's first time s: a share of inputs on its path (null: off)
   zero_start_share: 0.0           # that share of the windows with t_{n+1} <= s
+  zero_start_ode_steps: 0         # K > 0: also pull the student's output at (0, s) to the teacher's K-level plan
+  zero_start_ode_share: 0.25      # the share of the batch that term takes
+  zero_start_ode_weight: 1.0      # its weight (loss_zero_start)
 
 optim:
   name: adam

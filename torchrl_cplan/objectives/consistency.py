@@ -10,7 +10,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
-from torchrl_cplan.modules.sampling import guided_denoise, heun_step
+from torchrl_cplan.modules.sampling import guided_denoise, heun_sampler, heun_step
 from torchrl_cplan.objectives._inputs import (
     check_next_state_weight,
     masked_mean,
@@ -54,6 +54,14 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             straight path from zero at ``s`` to the window (the teacher's ODE path when its denoiser is constant),
             widened towards the shell. The teacher step and the target are taken from there as from any input.
         zero_start_share: that share, in ``[0, 1]``.
+        zero_start_ode_steps: K > 0 adds a direct term at the plan's own first input (needs ``zero_start_sigma``):
+            for the first ``zero_start_ode_share`` of the batch, the student's output from the zero latent at ``s``
+            (history written in) is pulled to the teacher's guided plan from there, K Heun levels from ``s`` down
+            (:func:`~torchrl_cplan.modules.sampling.heun_sampler`: the Decision Diffuser planner at
+            ``temperature=0``, ``sigma_max=s``), in the same distance and row weights, times
+            ``zero_start_ode_weight``. Output ``loss_zero_start`` beside ``loss_consistency``. 0 (the default): off.
+        zero_start_ode_share: the share of the batch that term takes (at least one window), in ``(0, 1]``.
+        zero_start_ode_weight: its weight.
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
         inference_dtype: run the no-grad half of the step (the teacher's ODE step and the target network) under
             ``torch.autocast`` in this dtype (e.g. ``torch.bfloat16``), their outputs cast back to the data's
@@ -94,6 +102,9 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         next_state_weight: float = 1.0,
         zero_start_sigma: float | None = None,
         zero_start_share: float = 0.0,
+        zero_start_ode_steps: int = 0,
+        zero_start_ode_share: float = 0.25,
+        zero_start_ode_weight: float = 1.0,
         reduction: str = "mean",
         inference_dtype: torch.dtype | None = None,
         validate_args: bool | None = None,
@@ -115,6 +126,15 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             raise ValueError(f"zero_start_sigma must be positive or None, found {zero_start_sigma}.")
         if not 0.0 <= zero_start_share <= 1.0:
             raise ValueError(f"zero_start_share must be in [0, 1], found {zero_start_share}.")
+        if int(zero_start_ode_steps) != zero_start_ode_steps or zero_start_ode_steps < 0:
+            raise ValueError(f"zero_start_ode_steps must be a non-negative integer, found {zero_start_ode_steps}.")
+        if zero_start_ode_steps > 0 and zero_start_sigma is None:
+            raise ValueError("zero_start_ode_steps > 0 needs zero_start_sigma (the plan's first time s).")
+        if not 0.0 < zero_start_ode_share <= 1.0 or not zero_start_ode_weight >= 0:
+            raise ValueError(
+                f"Need 0 < zero_start_ode_share <= 1 and zero_start_ode_weight >= 0, found "
+                f"{zero_start_ode_share} and {zero_start_ode_weight}."
+            )
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', found {reduction!r}.")
         if student.obs_dim != teacher.obs_dim:
@@ -128,6 +148,9 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         self.reduction = reduction
         self.zero_start_sigma = None if zero_start_sigma is None else float(zero_start_sigma)
         self.zero_start_share = float(zero_start_share)
+        self.zero_start_ode_steps = int(zero_start_ode_steps)
+        self.zero_start_ode_share = float(zero_start_ode_share)
+        self.zero_start_ode_weight = float(zero_start_ode_weight)
         if inference_dtype is not None and not isinstance(inference_dtype, torch.dtype):
             raise TypeError(f"inference_dtype must be a torch.dtype or None, found {inference_dtype!r}.")
         self.inference_dtype = inference_dtype
@@ -143,7 +166,8 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        return ["loss_consistency", "consistency_rmse", "guidance_scale_mean"]
+        keys = ["loss_consistency", "consistency_rmse", "guidance_scale_mean"]
+        return keys + (["loss_zero_start", "zero_start_rmse"] if self.zero_start_ode_steps > 0 else [])
 
     def _teacher_step(self, x, t_cur, t_next, return_to_go, w, x0):
         """One guided ODE step of the teacher from ``t_cur`` to ``t_next`` (per-sample ``[*B]`` times)."""
@@ -171,6 +195,30 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         chosen = (torch.rand(t.shape, device=t.device) < self.zero_start_share) & (t <= s)
         return torch.where(append_dims(chosen, x0.ndim), path, x)
 
+    def _zero_start_plan(self, x0, return_to_go, w):
+        """The teacher's guided plan from the zero latent at ``s`` (history of ``x0`` written in), the start input."""
+        start = self._known(torch.zeros_like(x0), x0)
+        k, s = self.zero_start_ode_steps, self.zero_start_sigma
+        levels = karras_sigmas(k, self.teacher_network.sigma_min, s).flip(0) if k > 1 else [s]
+        with self.teacher_network_params.to_module(self.teacher_network):
+            plan = heun_sampler(
+                self.teacher_network,
+                start,
+                levels,
+                return_to_go=return_to_go,
+                guidance_scale=w,
+                inpaint=lambda y: self._known(y, x0),
+                validate_args=False,
+            )
+        return start, plan
+
+    def _distance(self, prediction, target, loss_mask, rows):
+        """The per-sample distance and its squared error over the planned, valid rows."""
+        mse = masked_mean((prediction - target) ** 2, loss_mask, rows)
+        if self.distance == "l2":
+            return mse, mse
+        return (mse + self.huber_c**2).sqrt() - self.huber_c, mse
+
     def _known(self, x, x0):
         return write_known(x, x0, self.history_length, self.goal_conditioned)
 
@@ -191,7 +239,14 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             if self.inference_dtype is None
             else torch.autocast(device.type, dtype=self.inference_dtype)
         )
+        if self.zero_start_ode_steps > 0:  # the direct term's windows: the first share of the (random) batch
+            m = max(1, round(self.zero_start_ode_share * batch_shape.numel()))
+            flat = (x0.flatten(0, -3)[:m], return_to_go.flatten(0, -2)[:m], w.flatten()[:m])
+            flat_mask = loss_mask.flatten(0, -2)[:m]
         with torch.no_grad(), inference:
+            if self.zero_start_ode_steps > 0:
+                start, plan = self._zero_start_plan(*flat)
+                plan = plan.to(dtype)
             # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
             with self.teacher_network_params.to_module(self.teacher_network):
                 x_hat = self._teacher_step(x_next, t_next, t_n, return_to_go, w, x0).to(dtype)
@@ -200,20 +255,23 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         with self.student_network_params.to_module(self.student_network):
             prediction = self.student_network(x_next, t_next, return_to_go=return_to_go, guidance_scale=w)
         rows = next_state_row_weights(x0.shape[-2], self.history_length, self.next_state_weight, x0.device)
-        mse = masked_mean((prediction - target) ** 2, loss_mask, rows)
-        if self.distance == "l2":
-            loss = mse
-        else:
-            loss = (mse + self.huber_c**2).sqrt() - self.huber_c
+        loss, mse = self._distance(prediction, target, loss_mask, rows)
         if self.weighting == "inverse_step":
             loss = loss / (t_next - t_n)
         if self.validate_args:
             check_finite("loss_consistency", loss.detach())
-        return TensorDict(
-            {
-                "loss_consistency": self._reduce_loss(loss),
-                "consistency_rmse": mse.detach().mean().sqrt(),
-                "guidance_scale_mean": w.mean(),
-            },
-            batch_size=[],
-        )
+        out = {
+            "loss_consistency": self._reduce_loss(loss),
+            "consistency_rmse": mse.detach().mean().sqrt(),
+            "guidance_scale_mean": w.mean(),
+        }
+        if self.zero_start_ode_steps > 0:
+            s = torch.full(flat[2].shape, self.zero_start_sigma, device=device, dtype=dtype)
+            with self.student_network_params.to_module(self.student_network):
+                start_prediction = self.student_network(start, s, return_to_go=flat[1], guidance_scale=flat[2])
+            start_loss, start_mse = self._distance(start_prediction, plan, flat_mask, rows)
+            if self.validate_args:
+                check_finite("loss_zero_start", start_loss.detach())
+            out["loss_zero_start"] = self.zero_start_ode_weight * self._reduce_loss(start_loss)
+            out["zero_start_rmse"] = start_mse.detach().mean().sqrt()
+        return TensorDict(out, batch_size=[])
