@@ -370,6 +370,7 @@ def train_in_chunks(
     start: int = 0,
     on_point=None,
     recorded: list[dict] = (),
+    scored_as: dict | None = None,
 ) -> list[dict]:
     """Train up to each multiple of ``every`` (``train.steps`` / ``checkpoint.resume`` appended to ``cmd``), keep
     each chunk's checkpoint as ``step<k>.pt`` beside ``checkpoint``, score it with ``score(kept, k) -> dict`` on
@@ -383,6 +384,8 @@ def train_in_chunks(
     it in the results file at once: a run folder can be lost with its machine before the stage ends).
     ``recorded``: the curve an earlier run of the same command recorded (its folder lost): a point whose training
     fit the retrained run reproduces (:func:`same_fit`: the same weights) takes the recorded score unscored.
+    ``scored_as``: what a scored point must also hold to be kept (e.g. ``{"times": [2.5, 0.6]}``, the planner it was
+    scored with); a point that differs (or lacks it, where the value is not ``None``) is scored again.
 
     A chunk scored in ``curve_file`` whose ``step<k>.pt`` is gone while the run stands at or past it (a run folder
     restored by ``benchmarks/run_archive.py``, which keeps the best chunk only) keeps its point and is not trained
@@ -428,7 +431,7 @@ def train_in_chunks(
             curve.append(point)
         if fit is not None and not {"denoising_mse", "train_s"} & point.keys():
             point.update(fit(target))
-        if point.get("episodes") != episodes:
+        if point.get("episodes") != episodes or any(point.get(k) != v for k, v in (scored_as or {}).items()):
             earlier = next((c for c in recorded if c["step"] == target and c.get("episodes") == episodes), None)
             if earlier is not None and same_fit(point, earlier):
                 timing = {k: point.get(k) for k in ("train_wall_s", "train_s")}  # this run's, not the lost one's
@@ -673,26 +676,31 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         distill_every,
         args.distill_steps,
         root / "distill_curve.json",
-        lambda kept, k: _score(
-            evaluate(
-                kept,
-                root / f"distill_curve_step{k}",
-                args,
-                [2],
-                [],
-                args.student_curve_episodes,
-                log,
+        lambda kept, k: (
+            _score(
+                evaluate(
+                    kept,
+                    root / f"distill_curve_step{k}",
+                    args,
+                    [2],
+                    [],
+                    args.student_curve_episodes,
+                    log,
+                    args.curve_seed,
+                    args.curve_guidance_scale,
+                    args.student_curve_times,
+                ),
                 args.curve_seed,
-                args.curve_guidance_scale,
-            ),
-            args.curve_seed,
-            task,
+                task,
+            )
+            | ({} if args.student_curve_times is None else {"times": args.student_curve_times})
         ),
         args.student_curve_episodes,
         log,
         args.until_plateau,
         fit=lambda k: training_time(student.parent, k - distill_every, k, "distill"),
         on_point=lambda points: record_progress(out, task, seed, score_vs_distill_steps=points),
+        scored_as={"times": args.student_curve_times},
     )
     best_student = max(distill_curve, key=lambda c: c["normalized_score_mean"])
     student_ckpt = kept_chunk(root / "distill" / f"step{best_student['step']}.pt")
@@ -971,6 +979,14 @@ def main(argv=None):
         help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)",
     )
     parser.add_argument(
+        "--student-curve-times",
+        default=None,
+        metavar="T1,T2",
+        help="the consistency times of the student's chunk scores (CP N = 2 on --curve-seed; default: the planner "
+        "config's), e.g. the start a zero-start student is distilled for (2.5,0.6), so that the stopping rule "
+        "scores the planner that is deployed",
+    )
+    parser.add_argument(
         "--curve-seed",
         type=int,
         default=1000,
@@ -1093,6 +1109,14 @@ def main(argv=None):
         args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
     except ValueError:
         parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+    if args.student_curve_times is not None:
+        try:
+            args.student_curve_times = [float(t) for t in args.student_curve_times.split(",")]
+        except ValueError:
+            parser.error(f"--student-curve-times takes comma-separated times (T1,T2), found {args.student_curve_times}")
+        times = args.student_curve_times
+        if len(times) != 2 or not times[0] > times[1] > 0:
+            parser.error(f"--student-curve-times: two decreasing positive times T1,T2, found {times}")
     try:
         args.dd_sigma_max = [None if s == "T" else float(s) for s in args.dd_sigma_max]
     except ValueError:
@@ -1152,6 +1176,7 @@ def main(argv=None):
                 "episodes",
                 "curve_episodes",
                 "student_curve_episodes",
+                "student_curve_times",
                 "curve_seed",
                 "eval_envs",
                 "max_episode_steps",

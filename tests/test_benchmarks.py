@@ -359,12 +359,15 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "5,0.63",
         "--no-cp-default-times",
         "--teacher-denoiser",
+        "--student-curve-times",
+        "5,0.63",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
     assert "in_progress" not in result  # the run's finished stages went with its entries
     assert result["settings"]["distill_eval_every"] == 4 and result["settings"]["curve_seed"] == 1000
+    assert result["settings"]["student_curve_times"] == [5.0, 0.63]
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     assert result["settings"]["distill_distance"] == "pseudo_huber"
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
@@ -394,6 +397,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert sum(e["episode_scores"]) / 2 == pytest.approx(e["normalized_score_mean"], abs=1e-3)
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [4]
+        assert [c["times"] for c in e["score_vs_distill_steps"]] == [[5.0, 0.63]]  # --student-curve-times
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
         assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2]
         for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]:  # each chunk's episodes, for a split
@@ -632,6 +636,38 @@ def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
     falling = chunks(True, "c", fit=lambda k: {"denoising_mse": 1.0 / k, "denoising_mse_se": 0.01})
     assert [c["step"] for c in falling] == [1, 2, 3, 4]
     assert [c["denoising_mse"] for c in json.loads((tmp_path / "c.json").read_text())] == [1.0, 0.5, 1 / 3, 0.25]
+
+
+def test_train_in_chunks_scores_again_a_point_scored_otherwise(tmp_path, monkeypatch):
+    """``scored_as``: a kept point scored with other settings (another planner's times) is scored again, without
+    training again; one that holds them is kept; ``None`` matches a point scored without the key."""
+    scores = _load("scores")
+    monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    trainer = f"import sys, pathlib; pathlib.Path({str(ckpt)!r}).write_text(sys.argv[1].split('=')[1])"
+    cmd, curve_file, log = [sys.executable, "-c", trainer], tmp_path / "curve.json", tmp_path / "log"
+    scored = []
+
+    def chunks(times):
+        def score(kept, k):
+            scored.append((k, times))
+            return {"normalized_score_mean": 10.0 * k, "normalized_score_std": 1.0, "episodes": 4}
+
+        extra = {} if times is None else {"times": times}
+        return scores.train_in_chunks(
+            "t", cmd, ckpt, 1, 2, curve_file, lambda kept, k: score(kept, k) | extra, 4, log, scored_as=extra or None
+        )
+
+    chunks(None)
+    assert scored == [(1, None), (2, None)]
+    chunks(None)  # the same settings: nothing scored again
+    assert len(scored) == 2
+    curve = chunks([2.5, 0.6])  # the planner changed: both points scored again, no step trained again
+    assert scored[2:] == [(1, [2.5, 0.6]), (2, [2.5, 0.6])] and [c["times"] for c in curve] == [[2.5, 0.6]] * 2
+    assert int(ckpt.read_text()) == 2
+    chunks([2.5, 0.6])
+    assert len(scored) == 4
 
 
 def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch):
