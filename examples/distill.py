@@ -143,7 +143,14 @@ def train(cfg: DictConfig) -> str:
         }
 
     step, interrupted = utils.run_gradient_steps(
-        cfg, ctx, update, step=step, logger=logger, payload=payload, desc="distill", postfix=("train/loss_consistency",)
+        cfg,
+        ctx,
+        update,
+        step=step,
+        logger=logger,
+        payload=payload,
+        desc="distill",
+        postfix=("train/loss_consistency", "train/loss_zero_start"),  # (the second where the term is on)
     )
     loss_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group
     gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)
