@@ -142,15 +142,9 @@ def train(cfg: DictConfig) -> str:
             "train/lr": scheduler.get_last_lr()[0],
         }
 
+    bar = ("train/loss_consistency", "train/loss_zero_start")  # (the second where the term is on)
     step, interrupted = utils.run_gradient_steps(
-        cfg,
-        ctx,
-        update,
-        step=step,
-        logger=logger,
-        payload=payload,
-        desc="distill",
-        postfix=("train/loss_consistency", "train/loss_zero_start"),  # (the second where the term is on)
+        cfg, ctx, update, step=step, logger=logger, payload=payload, desc="distill", postfix=bar
     )
     loss_fn = None  # DDP's reducer holds the process group: free it before finish() destroys the group
     gc.collect()  # (freed after the destroy, gloo's destructor can wait forever on a peer that has exited)
