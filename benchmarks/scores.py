@@ -385,7 +385,8 @@ def train_in_chunks(
     ``recorded``: the curve an earlier run of the same command recorded (its folder lost): a point whose training
     fit the retrained run reproduces (:func:`same_fit`: the same weights) takes the recorded score unscored.
     ``scored_as``: what a scored point must also hold to be kept (e.g. ``{"times": [2.5, 0.6]}``, the planner it was
-    scored with); a point that differs (or lacks it, where the value is not ``None``) is scored again.
+    scored with); a point that differs (or lacks it, where the value is not ``None``) is scored again, and a recorded
+    point is taken only where it holds it too.
 
     A chunk scored in ``curve_file`` whose ``step<k>.pt`` is gone while the run stands at or past it (a run folder
     restored by ``benchmarks/run_archive.py``, which keeps the best chunk only) keeps its point and is not trained
@@ -397,6 +398,9 @@ def train_in_chunks(
     """
     if not 0 <= start < total:
         raise ValueError(f"{name}: the run's start step {start} must be in [0, {total}) (the step cap)")
+
+    def as_scored(point: dict) -> bool:
+        return all(point.get(k) == v for k, v in (scored_as or {}).items())
 
     def on_grid(point: dict) -> bool:
         return point["step"] >= start and (point["step"] - start) % every == 0
@@ -431,8 +435,10 @@ def train_in_chunks(
             curve.append(point)
         if fit is not None and not {"denoising_mse", "train_s"} & point.keys():
             point.update(fit(target))
-        if point.get("episodes") != episodes or any(point.get(k) != v for k, v in (scored_as or {}).items()):
-            earlier = next((c for c in recorded if c["step"] == target and c.get("episodes") == episodes), None)
+        if point.get("episodes") != episodes or not as_scored(point):
+            earlier = next(
+                (c for c in recorded if c["step"] == target and c.get("episodes") == episodes and as_scored(c)), None
+            )
             if earlier is not None and same_fit(point, earlier):
                 timing = {k: point.get(k) for k in ("train_wall_s", "train_s")}  # this run's, not the lost one's
                 point.update({**earlier, **timing, "score_recorded": True})
@@ -635,10 +641,23 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.eval_every,
         args.teacher_steps,
         work / "curve.json",
-        lambda kept, k: _score(
-            evaluate(kept, work / f"curve_step{k}", args, [], [20], args.curve_episodes, log, args.curve_seed),
-            args.curve_seed,
-            task,
+        lambda kept, k: (
+            _score(
+                evaluate(
+                    kept,
+                    work / f"curve_step{k}",
+                    args,
+                    [],
+                    [20],
+                    args.curve_episodes,
+                    log,
+                    args.curve_seed,
+                    sigma_max=args.curve_sigma_max,
+                ),
+                args.curve_seed,
+                task,
+            )
+            | ({} if args.curve_sigma_max is None else {"sigma_max": args.curve_sigma_max})
         ),
         args.curve_episodes,
         log,
@@ -650,6 +669,7 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         start=args.teacher_from,
         on_point=lambda points: record_progress(out, task, seed, score_vs_teacher_steps=points),
         recorded=recorded_curve(args.recorded, task, seed),
+        scored_as={"sigma_max": args.curve_sigma_max},
     )
     best = max(curve, key=lambda c: c["normalized_score_mean"])
     best_ckpt = kept_chunk(work / "teacher" / f"step{best['step']}.pt")
@@ -979,6 +999,14 @@ def main(argv=None):
         help="episodes per student chunk score (CP N=2 is cheap; 5 were too few to pick a chunk)",
     )
     parser.add_argument(
+        "--curve-sigma-max",
+        type=float,
+        default=None,
+        metavar="SIGMA",
+        help="Decision Diffuser's first noise level for the teacher's chunk scores (default: the teacher's T), e.g. "
+        "the start a deterministic plan is deployed from (2.5), so that the stopping rule scores that planner",
+    )
+    parser.add_argument(
         "--student-curve-times",
         default=None,
         metavar="T1,T2",
@@ -1109,6 +1137,8 @@ def main(argv=None):
         args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
     except ValueError:
         parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+    if args.curve_sigma_max is not None and not args.curve_sigma_max > 0:
+        parser.error(f"--curve-sigma-max must be positive, found {args.curve_sigma_max}")
     if args.student_curve_times is not None:
         try:
             args.student_curve_times = [float(t) for t in args.student_curve_times.split(",")]
@@ -1177,6 +1207,7 @@ def main(argv=None):
                 "curve_episodes",
                 "student_curve_episodes",
                 "student_curve_times",
+                "curve_sigma_max",
                 "curve_seed",
                 "eval_envs",
                 "max_episode_steps",

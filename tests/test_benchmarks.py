@@ -361,13 +361,16 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         "--teacher-denoiser",
         "--student-curve-times",
         "5,0.63",
+        "--curve-sigma-max",
+        "2.5",
     ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600, cwd=ROOT)
     result = json.loads(out.read_text())
     assert {"command", "date", "machine", "versions", "seeds", "settings", "entries"} <= set(result)
     assert "in_progress" not in result  # the run's finished stages went with its entries
     assert result["settings"]["distill_eval_every"] == 4 and result["settings"]["curve_seed"] == 1000
-    assert result["settings"]["student_curve_times"] == [5.0, 0.63]
+    assert result["settings"]["student_curve_times"] == [5.0, 0.63] and result["settings"]["curve_sigma_max"] == 2.5
+    assert (work / "pointmaze-umaze" / "seed0" / "curve_step2_from2.5" / "results.json").is_file()
     assert result["settings"]["distill_args"] == ["replay_buffer.batch_size=8"]
     assert result["settings"]["distill_distance"] == "pseudo_huber"
     got = {(e["planner"], e["steps"]) for e in result["entries"]}
@@ -398,6 +401,7 @@ def test_scores_pipeline_tiny_and_resumes(tmp_path):
         assert [c["step"] for c in e["score_vs_teacher_steps"]] == [2, 4]
         assert [c["step"] for c in e["score_vs_distill_steps"]] == [4]
         assert [c["times"] for c in e["score_vs_distill_steps"]] == [[5.0, 0.63]]  # --student-curve-times
+        assert [c["sigma_max"] for c in e["score_vs_teacher_steps"]] == [2.5, 2.5]  # --curve-sigma-max
         assert all(c["eval_seed"] == 1000 for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"])
         assert [c["episodes"] for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]] == [1, 1, 2]
         for c in e["score_vs_teacher_steps"] + e["score_vs_distill_steps"]:  # each chunk's episodes, for a split
