@@ -384,9 +384,9 @@ def train_in_chunks(
     it in the results file at once: a run folder can be lost with its machine before the stage ends).
     ``recorded``: the curve an earlier run of the same command recorded (its folder lost): a point whose training
     fit the retrained run reproduces (:func:`same_fit`: the same weights) takes the recorded score unscored.
-    ``scored_as``: what a scored point must also hold to be kept (e.g. ``{"times": [2.5, 0.6]}``, the planner it was
-    scored with); a point that differs (or lacks it, where the value is not ``None``) is scored again, and a recorded
-    point is taken only where it holds it too.
+    ``scored_as``: the settings a point is scored with (e.g. ``{"times": [2.5, 0.6]}``, its planner), written into
+    each point it scores (those not ``None``); a point that differs (or lacks one that is not ``None``) is scored
+    again, and a recorded point is taken only where it holds them too.
 
     A chunk scored in ``curve_file`` whose ``step<k>.pt`` is gone while the run stands at or past it (a run folder
     restored by ``benchmarks/run_archive.py``, which keeps the best chunk only) keeps its point and is not trained
@@ -444,6 +444,11 @@ def train_in_chunks(
                 point.update({**earlier, **timing, "score_recorded": True})
             else:
                 point.update(score(kept, target))
+                for key, value in (scored_as or {}).items():  # the settings it was scored with, none stale
+                    if value is None:
+                        point.pop(key, None)
+                    else:
+                        point[key] = value
         curve.sort(key=lambda c: c["step"])
         write_json(curve_file, curve)
         done_curve = [c for c in curve if c["step"] <= target and on_grid(c)]
@@ -641,23 +646,20 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         args.eval_every,
         args.teacher_steps,
         work / "curve.json",
-        lambda kept, k: (
-            _score(
-                evaluate(
-                    kept,
-                    work / f"curve_step{k}",
-                    args,
-                    [],
-                    [20],
-                    args.curve_episodes,
-                    log,
-                    args.curve_seed,
-                    sigma_max=args.curve_sigma_max,
-                ),
+        lambda kept, k: _score(
+            evaluate(
+                kept,
+                work / f"curve_step{k}",
+                args,
+                [],
+                [20],
+                args.curve_episodes,
+                log,
                 args.curve_seed,
-                task,
-            )
-            | ({} if args.curve_sigma_max is None else {"sigma_max": args.curve_sigma_max})
+                sigma_max=args.curve_sigma_max,
+            ),
+            args.curve_seed,
+            task,
         ),
         args.curve_episodes,
         log,
@@ -696,24 +698,21 @@ def run_task(task: str, seed: int, args) -> list[dict]:
         distill_every,
         args.distill_steps,
         root / "distill_curve.json",
-        lambda kept, k: (
-            _score(
-                evaluate(
-                    kept,
-                    root / f"distill_curve_step{k}",
-                    args,
-                    [2],
-                    [],
-                    args.student_curve_episodes,
-                    log,
-                    args.curve_seed,
-                    args.curve_guidance_scale,
-                    args.student_curve_times,
-                ),
+        lambda kept, k: _score(
+            evaluate(
+                kept,
+                root / f"distill_curve_step{k}",
+                args,
+                [2],
+                [],
+                args.student_curve_episodes,
+                log,
                 args.curve_seed,
-                task,
-            )
-            | ({} if args.student_curve_times is None else {"times": args.student_curve_times})
+                args.curve_guidance_scale,
+                args.student_curve_times,
+            ),
+            args.curve_seed,
+            task,
         ),
         args.student_curve_episodes,
         log,
@@ -1133,20 +1132,22 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.cp_guidance_episodes is None:
         args.cp_guidance_episodes = args.guidance_episodes
-    try:
-        args.cp_times = [[float(t) for t in spec.split(",")] for spec in args.cp_times]
-    except ValueError:
-        parser.error(f"--cp-times takes comma-separated times (T1,T2), found {args.cp_times}")
+
+    def schedule(flag: str, spec: str) -> list[float]:
+        """``T1,T2`` as two decreasing positive times, or the parser's error naming ``flag``."""
+        try:
+            times = [float(t) for t in spec.split(",")]
+        except ValueError:
+            parser.error(f"{flag} takes comma-separated times (T1,T2), found {spec!r}")
+        if len(times) != 2 or not times[0] > times[1] > 0:
+            parser.error(f"{flag}: each schedule is two decreasing positive times T1,T2, found {times}")
+        return times
+
+    args.cp_times = [schedule("--cp-times", spec) for spec in args.cp_times]
+    if args.student_curve_times is not None:
+        args.student_curve_times = schedule("--student-curve-times", args.student_curve_times)
     if args.curve_sigma_max is not None and not args.curve_sigma_max > 0:
         parser.error(f"--curve-sigma-max must be positive, found {args.curve_sigma_max}")
-    if args.student_curve_times is not None:
-        try:
-            args.student_curve_times = [float(t) for t in args.student_curve_times.split(",")]
-        except ValueError:
-            parser.error(f"--student-curve-times takes comma-separated times (T1,T2), found {args.student_curve_times}")
-        times = args.student_curve_times
-        if len(times) != 2 or not times[0] > times[1] > 0:
-            parser.error(f"--student-curve-times: two decreasing positive times T1,T2, found {times}")
     try:
         args.dd_sigma_max = [None if s == "T" else float(s) for s in args.dd_sigma_max]
     except ValueError:
@@ -1155,9 +1156,6 @@ def main(argv=None):
         parser.error(f"--dd-sigma-max: each level must be positive, found {args.dd_sigma_max}")
     if not args.cp_default_times and not args.cp_times:
         parser.error("--no-cp-default-times needs at least one --cp-times schedule")
-    for times in args.cp_times:
-        if len(times) != 2 or not times[0] > times[1] > 0:
-            parser.error(f"--cp-times: each schedule is two decreasing positive times T1,T2, found {times}")
     for name in ("teacher_args", "distill_args"):  # ``preset=X`` (the old way) means --preset X
         preset, rest = split_preset(getattr(args, name))
         if preset is not None and preset != args.preset:

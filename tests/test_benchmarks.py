@@ -644,7 +644,8 @@ def test_train_in_chunks_stops_on_plateau(tmp_path, monkeypatch):
 
 def test_train_in_chunks_scores_again_a_point_scored_otherwise(tmp_path, monkeypatch):
     """``scored_as``: a kept point scored with other settings (another planner's times) is scored again, without
-    training again; one that holds them is kept; ``None`` matches a point scored without the key."""
+    training again, and carries the settings it was scored with; one that holds them is kept; ``None`` matches a
+    point without the key (and drops it from a point scored again)."""
     scores = _load("scores")
     monkeypatch.setattr(scores, "step_of", lambda path: int(path.read_text()) if path.is_file() else 0)
     ckpt = tmp_path / "run" / "checkpoint.pt"
@@ -658,10 +659,8 @@ def test_train_in_chunks_scores_again_a_point_scored_otherwise(tmp_path, monkeyp
             scored.append((k, times))
             return {"normalized_score_mean": 10.0 * k, "normalized_score_std": 1.0, "episodes": 4}
 
-        extra = {} if times is None else {"times": times}
-        return scores.train_in_chunks(
-            "t", cmd, ckpt, 1, 2, curve_file, lambda kept, k: score(kept, k) | extra, 4, log, scored_as=extra or None
-        )
+        # (as the pipeline calls it: the score without the times, which train_in_chunks writes into each point)
+        return scores.train_in_chunks("t", cmd, ckpt, 1, 2, curve_file, score, 4, log, scored_as={"times": times})
 
     chunks(None)
     assert scored == [(1, None), (2, None)]
@@ -672,6 +671,10 @@ def test_train_in_chunks_scores_again_a_point_scored_otherwise(tmp_path, monkeyp
     assert int(ckpt.read_text()) == 2
     chunks([2.5, 0.6])
     assert len(scored) == 4
+    curve = chunks(None)  # back to the default: scored again, the times it no longer holds dropped
+    assert scored[4:] == [(1, None), (2, None)] and all("times" not in c for c in curve)
+    chunks(None)
+    assert len(scored) == 6
 
 
 def test_train_in_chunks_from_a_run_that_stands_past_zero(tmp_path, monkeypatch):

@@ -10,7 +10,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_cplan._utils import ValidateArgs, append_dims, check_finite
 from torchrl_cplan.modules.edm import ConsistencyPrecond, EDMPrecond, karras_sigmas
-from torchrl_cplan.modules.sampling import guided_denoise, heun_sampler, heun_step
+from torchrl_cplan.modules.sampling import HeunPlanSampler, guided_denoise, heun_step
 from torchrl_cplan.objectives._inputs import (
     check_next_state_weight,
     masked_mean,
@@ -57,7 +57,7 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         zero_start_ode_steps: K > 0 adds a direct term at the plan's own first input (needs ``zero_start_sigma``):
             for the first ``zero_start_ode_share`` of the batch, the student's output from the zero latent at ``s``
             (history written in) is pulled to the teacher's guided plan from there, K Heun levels from ``s`` down
-            (:func:`~torchrl_cplan.modules.sampling.heun_sampler`: the Decision Diffuser planner at
+            (:class:`~torchrl_cplan.modules.sampling.HeunPlanSampler`, the Decision Diffuser planner's sampler, at
             ``temperature=0``, ``sigma_max=s``), in the same distance and row weights, times
             ``zero_start_ode_weight``. Output ``loss_zero_start`` beside ``loss_consistency``. 0 (the default): off.
         zero_start_ode_share: the share of the batch that term takes (at least one window), in ``(0, 1]``.
@@ -149,6 +149,11 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         self.zero_start_sigma = None if zero_start_sigma is None else float(zero_start_sigma)
         self.zero_start_share = float(zero_start_share)
         self.zero_start_ode_steps = int(zero_start_ode_steps)
+        self.zero_start_sampler = (
+            HeunPlanSampler(self.zero_start_ode_steps, teacher.sigma_min, self.zero_start_sigma, temperature=0.0)
+            if self.zero_start_ode_steps > 0
+            else None
+        )
         self.zero_start_ode_share = float(zero_start_ode_share)
         self.zero_start_ode_weight = float(zero_start_ode_weight)
         if inference_dtype is not None and not isinstance(inference_dtype, torch.dtype):
@@ -196,15 +201,13 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
         return torch.where(append_dims(chosen, x0.ndim), path, x)
 
     def _zero_start_plan(self, x0, return_to_go, w):
-        """The teacher's guided plan from the zero latent at ``s`` (history of ``x0`` written in), the start input."""
+        """The teacher's guided plan from the zero latent at ``s`` (history of ``x0`` written in), the start input:
+        the Decision Diffuser planner's own sampler at ``temperature=0``."""
         start = self._known(torch.zeros_like(x0), x0)
-        k, s = self.zero_start_ode_steps, self.zero_start_sigma
-        levels = karras_sigmas(k, self.teacher_network.sigma_min, s).flip(0) if k > 1 else [s]
         with self.teacher_network_params.to_module(self.teacher_network):
-            plan = heun_sampler(
+            plan = self.zero_start_sampler(
                 self.teacher_network,
-                start,
-                levels,
+                torch.zeros_like(x0),  # the unit noise, scaled by the temperature 0
                 return_to_go=return_to_go,
                 guidance_scale=w,
                 inpaint=lambda y: self._known(y, x0),
@@ -239,12 +242,10 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             if self.inference_dtype is None
             else torch.autocast(device.type, dtype=self.inference_dtype)
         )
-        if self.zero_start_ode_steps > 0:  # the direct term's windows: the first share of the (random) batch
-            m = max(1, round(self.zero_start_ode_share * batch_shape.numel()))
-            flat = (x0.flatten(0, -3)[:m], return_to_go.flatten(0, -2)[:m], w.flatten()[:m])
-            flat_mask = loss_mask.flatten(0, -2)[:m]
         with torch.no_grad(), inference:
-            if self.zero_start_ode_steps > 0:
+            if self.zero_start_ode_steps > 0:  # the direct term's windows: the first share of the (random) batch
+                m = max(1, round(self.zero_start_ode_share * batch_shape.numel()))
+                flat = (x0.flatten(0, -3)[:m], return_to_go.flatten(0, -2)[:m], w.flatten()[:m])
                 start, plan = self._zero_start_plan(*flat)
                 plan = plan.to(dtype)
             # Line 6: the guided teacher ODE step; line 7's target f_theta-(x_hat_{t_n}, w, c, t_n).
@@ -269,7 +270,7 @@ class GuidedConsistencyDistillationLoss(ValidateArgs, LossModule):
             s = torch.full(flat[2].shape, self.zero_start_sigma, device=device, dtype=dtype)
             with self.student_network_params.to_module(self.student_network):
                 start_prediction = self.student_network(start, s, return_to_go=flat[1], guidance_scale=flat[2])
-            start_loss, start_mse = self._distance(start_prediction, plan, flat_mask, rows)
+            start_loss, start_mse = self._distance(start_prediction, plan, loss_mask.flatten(0, -2)[:m], rows)
             if self.validate_args:
                 check_finite("loss_zero_start", start_loss.detach())
             out["loss_zero_start"] = self.zero_start_ode_weight * self._reduce_loss(start_loss)
