@@ -1,12 +1,18 @@
 """Behavior policies, locomotion generation and the atomic Minari writer (tiny step counts, temporary roots)."""
 
+import json
+import os
 import shutil
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+from minari.data_collector.episode_buffer import EpisodeBuffer
 
 from torchrl_cplan.data.generation import (
     PolicyFileError,
@@ -15,6 +21,7 @@ from torchrl_cplan.data.generation import (
     make_dataset,
     resolve_policies_dir,
 )
+from torchrl_cplan.data.generation._minari import AtomicDatasetWriter, remove_stale_staging
 from torchrl_cplan.data.generation.locomotion import rollout_episodes
 
 POLICIES = Path(__file__).resolve().parents[1].parent / "shared" / "behavior_policies"
@@ -170,3 +177,68 @@ class TestAtomicWriting:
         make_dataset("hopper-random", steps=250, seed=5, overwrite=True)
         ds = minari.load_dataset("cplan/hopper/random-v0")
         assert ds.storage.metadata["cplan"]["seed"] == 5 and ds.total_steps == 250
+
+
+class TestStaleStaging:
+    """A writer killed outright leaves its staging folder; the next writer removes it once its process is gone."""
+
+    @staticmethod
+    def _dead_pid():
+        proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+        return int(proc.stdout)
+
+    @staticmethod
+    def _staging(root, name, **owner):
+        path = root / f".cplan-staging-{name}"
+        (path / "demo" / "pendulum-v0" / "data").mkdir(parents=True)
+        if owner:
+            owner = {"host": socket.gethostname(), "dataset_id": "demo/pendulum-v0", **owner}
+            (path / "owner.json").write_text(json.dumps(owner))
+        return path
+
+    @staticmethod
+    def _write(root):
+        env = gym.make("Pendulum-v1")
+        with AtomicDatasetWriter("demo/other-v0", env.observation_space, env.action_space, env.spec, root=root) as w:
+            w.add_episode(
+                EpisodeBuffer(
+                    observations=np.zeros((2, 3)),
+                    actions=np.zeros((1, 1), "f"),
+                    rewards=[0.0],
+                    terminations=[False],
+                    truncations=[True],
+                )
+            )
+
+    def test_dead_owner_removed_others_kept(self, tmp_path):
+        dead = self._staging(tmp_path, "dead", pid=self._dead_pid())
+        live = self._staging(tmp_path, "live", pid=os.getpid())
+        remote = self._staging(tmp_path, "remote", pid=self._dead_pid(), host="not-" + socket.gethostname())
+        unowned = self._staging(tmp_path, "unowned")
+        self._write(tmp_path)  # the next writer sweeps on entry, and leaves no staging folder of its own
+        assert not dead.exists()
+        assert live.exists() and remote.exists() and unowned.exists()
+        assert sorted(p.name for p in tmp_path.glob(".cplan-staging-*")) == [
+            ".cplan-staging-live",
+            ".cplan-staging-remote",
+            ".cplan-staging-unowned",
+        ]
+        assert (tmp_path / "demo" / "other-v0" / "data" / "metadata.json").is_file()
+
+    def test_dataset_moved_aside_is_put_back(self, tmp_path):
+        staging = self._staging(tmp_path, "killed", pid=self._dead_pid())
+        (staging / ".replaced" / "data").mkdir(parents=True)  # killed between the two renames of an overwrite
+        (staging / ".replaced" / "data" / "main_data.hdf5").write_bytes(b"old dataset")
+        assert remove_stale_staging(tmp_path) == [staging]
+        restored = tmp_path / "demo" / "pendulum-v0" / "data" / "main_data.hdf5"
+        assert restored.read_bytes() == b"old dataset" and not staging.exists()
+
+    def test_moved_aside_kept_when_its_place_is_taken(self, tmp_path):
+        staging = self._staging(tmp_path, "killed", pid=self._dead_pid())
+        (staging / ".replaced").mkdir()
+        (tmp_path / "demo" / "pendulum-v0").mkdir(parents=True)
+        assert remove_stale_staging(tmp_path) == []
+        assert (staging / ".replaced").is_dir()
+
+    def test_missing_root(self, tmp_path):
+        assert remove_stale_staging(tmp_path / "absent") == []

@@ -5,13 +5,18 @@ the episodes are streamed (a few at a time, so 4M steps never sit in memory) int
 ``<root>/.cplan-staging-<uuid>/<dataset_id>/data`` with the final id already in ``metadata.json``; only when the
 generator finishes is the folder renamed into place. A dataset that already exists is replaced only with
 ``overwrite=True``, by two renames (old -> hidden trash, staged -> final), so a reader never sees a half-written
-dataset and an interrupted run leaves nothing behind. Hidden folders are ignored by ``minari.list_local_datasets``.
+dataset and an interrupted run leaves nothing behind. A run killed outright (no exception, no ``finally``) leaves its
+staging folder; the next writer in the same root removes it once the process that owned it (``owner.json``: host, pid,
+dataset id) is gone, first putting back a dataset it had moved aside for replacement. Hidden folders are ignored by
+``minari.list_local_datasets``.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import socket
 import uuid
 from pathlib import Path
 
@@ -21,9 +26,11 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from minari.dataset.minari_dataset import parse_dataset_id
 from minari.dataset.minari_storage import MinariStorage
 
-__all__ = ["AtomicDatasetWriter", "dataset_path", "datasets_root"]
+__all__ = ["AtomicDatasetWriter", "dataset_path", "datasets_root", "remove_stale_staging"]
 
 _AUTHOR = "torchrl_cplan"
+_STAGING_PREFIX = ".cplan-staging-"
+_OWNER_FILE = "owner.json"
 
 
 def datasets_root(root: str | os.PathLike | None = None) -> Path:
@@ -37,6 +44,44 @@ def datasets_root(root: str | os.PathLike | None = None) -> Path:
 def dataset_path(dataset_id: str, root: str | os.PathLike | None = None) -> Path:
     """Folder of a local dataset (the one that holds ``data/``)."""
     return datasets_root(root) / dataset_id
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_staging(root: str | os.PathLike | None = None) -> list[Path]:
+    """Remove the staging folders under ``root`` whose writer (on this host) is no longer running.
+
+    A folder whose ``owner.json`` is missing, unreadable, from another host or from a live process is left alone. A
+    dataset the dead writer had moved aside to replace it (``.replaced``) is renamed back into place first, if its
+    place is still empty. Returns the folders removed.
+    """
+    removed = []
+    root = datasets_root(root)
+    for staging in sorted(root.glob(f"{_STAGING_PREFIX}*")) if root.is_dir() else []:
+        try:
+            owner = json.loads((staging / _OWNER_FILE).read_text())
+            host, pid, dataset_id = owner["host"], int(owner["pid"]), owner["dataset_id"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if host != socket.gethostname() or _process_alive(pid):
+            continue
+        trash, final = staging / ".replaced", root / dataset_id
+        if trash.exists():
+            if final.exists():
+                continue  # both the moved-aside and a new dataset exist: leave it for a person to decide
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(trash, final)
+        shutil.rmtree(staging, ignore_errors=True)
+        removed.append(staging)
+    return removed
 
 
 class AtomicDatasetWriter:
@@ -57,15 +102,16 @@ class AtomicDatasetWriter:
 
     Examples:
         >>> import numpy as np, tempfile
-        >>> env = gym.make("Pendulum-v1")
+        >>> env, tmp = gym.make("Pendulum-v1"), tempfile.TemporaryDirectory()
         >>> with AtomicDatasetWriter("demo/pendulum-v0", env.observation_space, env.action_space,
-        ...                          env.spec, root=tempfile.mkdtemp()) as writer:
+        ...                          env.spec, root=tmp.name) as writer:
         ...     writer.add_episode(EpisodeBuffer(observations=np.zeros((3, 3)), actions=np.zeros((2, 1), "f"),
         ...                                      rewards=[0.0, 0.0], terminations=[False, False],
         ...                                      truncations=[False, True]))
         ...     writer.update_metadata({"description": "two steps"})
         >>> writer.path.joinpath("data", "metadata.json").exists()
         True
+        >>> tmp.cleanup()
     """
 
     def __init__(
@@ -103,9 +149,12 @@ class AtomicDatasetWriter:
                 f"dataset {self.dataset_id} already exists at {self.path}; pass overwrite=True (CLI: --overwrite)"
             )
         self.root.mkdir(parents=True, exist_ok=True)
-        self._staging = self.root / f".cplan-staging-{uuid.uuid4().hex}"
+        remove_stale_staging(self.root)
+        self._staging = self.root / f"{_STAGING_PREFIX}{uuid.uuid4().hex}"
         data_path = self._staging / self.dataset_id / "data"
         data_path.mkdir(parents=True)
+        owner = {"host": socket.gethostname(), "pid": os.getpid(), "dataset_id": self.dataset_id}
+        (self._staging / _OWNER_FILE).write_text(json.dumps(owner))
         self._storage = MinariStorage.new(
             data_path,
             observation_space=self.observation_space,
