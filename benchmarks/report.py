@@ -115,11 +115,17 @@ def per_seed_gaps(rows: list[dict], cp_key=("consistency", 2)) -> dict[int, tupl
 
 
 def gap_standard_error(rows: list[dict], cp_key=("consistency", 2)) -> float:
-    """The standard error of CP N=2 (or the column ``cp_key``) minus DD N=20: over the training seeds' gaps where
-    there are several (sample std / sqrt(seeds)), else the one seed's from its episodes (:func:`seed_gap`)."""
+    """The standard error of CP N=2 (or the column ``cp_key``) minus DD N=20.
+
+    With several training seeds, the mean of their gaps has two estimates of its error: the spread between the seeds
+    (sample std / sqrt(seeds)) and the episodes' own noise (sqrt(sum of the seeds' squared errors) / seeds); with two
+    or three seeds the first can fall far under the second by chance, so the larger is reported. With one seed, its
+    error from its episodes (:func:`seed_gap`)."""
     gaps = per_seed_gaps(rows, cp_key)
     if len(gaps) >= 2:
-        return statistics.stdev(g for g, _ in gaps.values()) / math.sqrt(len(gaps))
+        between = statistics.stdev(g for g, _ in gaps.values()) / math.sqrt(len(gaps))
+        within = math.sqrt(sum(se**2 for _, se in gaps.values())) / len(gaps)
+        return max(between, within)
     if gaps:
         return next(iter(gaps.values()))[1]
     return seed_gap(*(cell(rows, *key) for key in (cp_key, ("decision_diffuser", 20))))[1]

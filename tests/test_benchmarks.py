@@ -2,6 +2,7 @@
 
 import json
 import math
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -127,14 +128,15 @@ def test_report_pools_seeds_exactly():
         for k in (("consistency", 2), ("decision_diffuser", 20), ("behaviour_cloning", None))
     )
     gaps = [np.mean(episodes[("consistency", 2)][s]) - np.mean(episodes[("decision_diffuser", 20)][s]) for s in (0, 1)]
-    se = np.std(gaps, ddof=1) / np.sqrt(2)  # two training seeds: the standard error over the seeds' gaps
-    assert f"| {cp2 - dd20:+.1f} ± {se:.1f} | {cp2 - bc:+.1f} |" in row
-    assert "| 0,1 | 9000 / 6000 | 2.2% |" in row and "111.8 / 107.5 / 52.5" in row  # 9000 x 256 / (2e5 x 512)
-    assert "D4RL-style" in text
     ses = [  # no episode_scores kept: each seed's gap has the independent episodes' standard error
         np.sqrt(episodes[("consistency", 2)][s].var() / 20 + episodes[("decision_diffuser", 20)][s].var() / 20)
         for s in (0, 1)
     ]
+    # two training seeds: the larger of the spread over the seeds' gaps and the episodes' own noise
+    se = max(np.std(gaps, ddof=1) / np.sqrt(2), np.sqrt(ses[0] ** 2 + ses[1] ** 2) / 2)
+    assert f"| {cp2 - dd20:+.1f} ± {se:.1f} | {cp2 - bc:+.1f} |" in row
+    assert "| 0,1 | 9000 / 6000 | 2.2% |" in row and "111.8 / 107.5 / 52.5" in row  # 9000 x 256 / (2e5 x 512)
+    assert "D4RL-style" in text
     assert (
         f"hopper-medium-expert, CP2 − DD20 per training seed (± s.e. over its episodes): seed 0 {gaps[0]:+.1f} ± "
         f"{ses[0]:.1f}, seed 1 {gaps[1]:+.1f} ± {ses[1]:.1f}; over the 2 seeds {np.mean(gaps):+.1f} ± "
@@ -142,6 +144,22 @@ def test_report_pools_seeds_exactly():
     ) in text
     one_seed = [e for e in payload["entries"] if e["seeds"] == [0]]  # one seed: the episodes' standard error
     assert report.gap_standard_error(one_seed) == pytest.approx(ses[0])
+
+
+def test_report_gap_error_over_seeds_is_the_larger_estimate():
+    """Seeds whose gaps agree by chance keep their episodes' noise; seeds that disagree report their spread."""
+    report = _load("report")
+
+    def gaps(values, se):
+        return {seed: (g, se) for seed, g in enumerate(values)}
+
+    for values, se, expected in (
+        ([-1.0, -1.2], 6.0, math.sqrt(2 * 6.0**2) / 2),  # close gaps, noisy episodes: the episodes' noise
+        ([-10.0, 10.0], 1.0, statistics.stdev([-10.0, 10.0]) / math.sqrt(2)),  # far apart: the spread
+    ):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(report, "per_seed_gaps", lambda rows, key=None, g=gaps(values, se): g)
+            assert report.gap_standard_error([]) == pytest.approx(expected)
 
 
 def test_report_pairs_episodes_kept_on_the_same_seeds():
@@ -231,7 +249,8 @@ def test_report_adds_the_pick_at_two_calls_or_fewer_where_marked():
     assert cells[head.index("CP ≤2 calls")] == f"{pick:.1f} ± {np.concatenate(picked).std():.1f} (N=1,2)"
     dd = [episodes[("decision_diffuser", 20)][s].mean() for s in (0, 1)]
     gaps = [picked[s].mean() - dd[s] for s in (0, 1)]
-    se = np.std(gaps, ddof=1) / np.sqrt(2)
+    ses = [np.sqrt(picked[s].var() / 20 + episodes[("decision_diffuser", 20)][s].var() / 20) for s in (0, 1)]
+    se = max(np.std(gaps, ddof=1) / np.sqrt(2), np.sqrt(ses[0] ** 2 + ses[1] ** 2) / 2)
     assert cells[head.index("CP≤2 − DD20 ± s.e.")] == f"{pick - np.mean(dd):+.1f} ± {se:.1f}"
     assert any(line.startswith("hopper-medium-expert, CP≤2 − DD20 per training seed") for line in lines)
     assert any(line.startswith("hopper-medium-expert, CP2 − DD20 per training seed") for line in lines)
