@@ -5,6 +5,9 @@
 # loss.next_state_weight=10 loss.guidance_scale_max=6.0 optim.decay_steps=4000 loss.zero_start_sigma=2.5
 # loss.zero_start_share=1.0 loss.zero_start_ode_steps=10 train.steps=4000; both planners planner.temperature=0.0
 # planner.return_condition=reduce, DD at w = 1 from planner.sigma_max=2.5, CP at w = 3 and planner.times=[2.5,0.2].
+# Pick the teacher's checkpoint from the deployed start (benchmarks/scores.py --curve-sigma-max 2.5): on training seed 1
+# a curve from T = 80 stopped at 20k steps (DD N = 20 60.9, CP N = 2 60.8), while from 2.5 that teacher scored 62.1,
+# 76.2 and 85.2 at 20k, 30k and 40k steps (seed 1000).
 name: halfcheetah-medium-expert
 dataset_id: cplan/halfcheetah/medium-expert-v0
 task: halfcheetah
