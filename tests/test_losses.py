@@ -279,9 +279,9 @@ class TestGuidedConsistencyDistillationLoss:
         teacher.c, teacher.dummy = torch.randn(C + H, D), nn.Parameter(torch.zeros(()))
         student = ConsistencyPrecond.from_teacher(EDMPrecond(TemporalUnet(obs_dim=D, dim=8, dim_mults=(1, 2))))
         student.model.register_forward_pre_hook(lambda m, args: student_inputs.append(args[0].detach().clone()))
-        td, out = windows(8), {}
+        td, out, losses = windows(8), {}, {}
         for weight in (1.0, 3.0):
-            loss = GuidedConsistencyDistillationLoss(
+            loss = losses[weight] = GuidedConsistencyDistillationLoss(
                 student,
                 teacher,
                 history_length=C,
@@ -310,7 +310,10 @@ class TestGuidedConsistencyDistillationLoss:
         torch.testing.assert_close(out[1.0]["loss_zero_start"], expected, rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(out[3.0]["loss_zero_start"], 3 * expected, rtol=1e-4, atol=1e-6)
         out[1.0]["loss_zero_start"].sum().backward()
-        assert all(p.grad is not None for p in loss.parameters())
+        # the student's parameters (the only ones an optimizer sees; tensordict 0.14's to_module also lists a frozen
+        # teacher's top-level parameter, such as ``dummy`` here, among the loss's parameters after a call)
+        student_params = list(losses[1.0].student_network_params.parameters())
+        assert student_params and all(p.grad is not None for p in student_params)
         with pytest.raises(ValueError, match="zero_start_sigma"):
             GuidedConsistencyDistillationLoss(student, teacher, history_length=C, zero_start_ode_steps=2)
         for bad in ({"zero_start_ode_steps": -1}, {"zero_start_ode_share": 0.0}, {"zero_start_ode_weight": -1.0}):
